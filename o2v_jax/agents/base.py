@@ -1,0 +1,45 @@
+"""The protocol that lets one engine serve every algorithm: the engine never asks which agent
+it is running. Arrays in `extras` and `targets` are per step: [T, B] in a rollout, [N] in a
+minibatch."""
+
+from typing import Any, NamedTuple, Protocol
+
+import jax
+
+Params = Any
+Carry = Any
+
+
+class Minibatch(NamedTuple):
+    obs: jax.Array  # [N, obs] normalised observation the action was taken at
+    action: jax.Array  # [N, act] the sampled (unclipped) action
+    extras: dict  # agent-defined, recorded at acting time (log-probs, values, options)
+    targets: dict  # agent-defined, from `targets` (advantages, returns)
+
+
+class Agent(Protocol):
+    def init(self, key: jax.Array) -> Params: ...
+
+    def initial_carry(self, num_envs: int) -> Carry:
+        """Per-env decision state carried across steps (e.g. the previous option)."""
+
+    def act(self, params: Params, obs: jax.Array, carry: Carry, key: jax.Array, deterministic: bool = False):
+        """obs [B, obs] -> (action [B, act], extras dict of [B] arrays)."""
+
+    def next_carry(self, carry: Carry, extras: dict, episode_end: jax.Array) -> Carry:
+        """The carry for the next step; reset where `episode_end` [B] is set."""
+
+    def bootstrap_values(self, params: Params, next_obs: jax.Array, extras: dict) -> jax.Array:
+        """Value of the true next state [N] given what was chosen at this step."""
+
+    def targets(self, rewards, terminations, episode_ends, extras, bootstrap, hparams, normalize) -> dict:
+        """[T, B] advantages and returns for each policy of the agent."""
+
+    def loss_terms(self, params: Params, batch: Minibatch, hparams, key: jax.Array) -> tuple[dict, dict]:
+        """({group name: scalar loss}, {metric name: scalar}). Groups are optimised together
+        (`update_mode='joint'`) or in separate passes in `loss_groups` order."""
+
+    loss_groups: tuple[str, ...]
+
+    def rollout_metrics(self, extras: dict) -> dict:
+        """Scalars summarising a rollout's [T, B] extras (e.g. option durations)."""

@@ -1,0 +1,230 @@
+"""Option2Vec: options as embedding vectors, an attention encoder for the option policy
+P(o_t | s_t, o_{t-1}) and one decoder P(a_t | s_t, o_t) shared by all options.
+
+Value functions (REFERENCE.md, paper Eq. 6-8): the critic gives Q_O[s, .] for all K options;
+Vbar[s_t, o_{t-1}] = sum_o P(o | s_t, o_{t-1}) Q_O[s_t, o]. The option policy's advantage is
+taken against Vbar[s_t, o_{t-1}], the action policy's against Q_O[s_t, o_t]; both bootstrap
+from Vbar[s_{t+1}, o_t].
+"""
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from o2v_jax import gae as gae_lib
+from o2v_jax import losses
+from o2v_jax.agents.base import Minibatch
+from o2v_jax.config import HParams, TrainConfig
+
+MIN_STD = 1e-3
+
+
+class O2VNetwork(nn.Module):
+    action_size: int
+    num_options: int = 4
+    embed_dim: int = 40
+    num_heads: int = 1
+    ff_dim: int = 50
+    hidden: tuple[int, ...] = (64, 64)
+    first_option_hidden: int = 64
+    dropout: float = 0.0
+    detach_embeddings: bool = True
+
+    def setup(self):
+        d, k = self.embed_dim, self.num_options
+        self.option_embeddings = self.param("option_embeddings", nn.initializers.orthogonal(), (k, d))
+        self.state_token = nn.Dense(d, name="state_token")
+        self.state_norm = nn.LayerNorm(name="state_norm")
+        self.attention = nn.MultiHeadDotProductAttention(
+            num_heads=self.num_heads, qkv_features=d, out_features=d, dropout_rate=self.dropout, name="attention"
+        )
+        self.attn_dropout = nn.Dropout(self.dropout)
+        self.attn_norm = nn.LayerNorm(name="attn_norm")
+        self.ff_in = nn.Dense(self.ff_dim, name="ff_in")
+        self.ff_out = nn.Dense(d, name="ff_out")
+        self.ff_dropout = nn.Dropout(self.dropout)
+        self.ff_norm = nn.LayerNorm(name="ff_norm")
+        self.out_norm = nn.LayerNorm(name="out_norm")
+        self.option_head = nn.Dense(k, name="option_head")
+        self.first_hidden = nn.Dense(self.first_option_hidden, name="first_hidden")
+        self.first_head = nn.Dense(k, name="first_head")
+        self.decoder = [nn.Dense(h, name=f"decoder_{i}") for i, h in enumerate(self.hidden)]
+        self.mean_head = nn.Dense(self.action_size, name="mean_head")
+        self.std_head = nn.Dense(self.action_size, name="std_head")
+        self.critic = [nn.Dense(h, name=f"critic_{i}") for i, h in enumerate(self.hidden)]
+        self.q_head = nn.Dense(k, name="q_head")
+
+    def _embed(self, option: jax.Array, detach: bool) -> jax.Array:
+        table = jax.lax.stop_gradient(self.option_embeddings) if detach else self.option_embeddings
+        return table[option]
+
+    def option_logits(self, obs, prev_option, is_first, deterministic: bool = True):
+        """Logits [B, K] of P(o_t | s_t, o_{t-1}); the first-step head where is_first [B]."""
+        token = self.state_norm(nn.relu(self.state_token(obs)))  # [B, d]
+        query = jnp.stack([token, self._embed(prev_option, detach=False)], axis=1)  # [B, 2, d]
+        keys = jnp.broadcast_to(self.option_embeddings, (obs.shape[0],) + self.option_embeddings.shape)  # [B, K, d]
+        attended = self.attention(query, keys, keys, deterministic=deterministic)
+        x = self.attn_norm(query + self.attn_dropout(attended, deterministic=deterministic))
+        ff = self.ff_out(nn.relu(self.ff_in(x)))
+        x = self.out_norm(self.ff_norm(x + self.ff_dropout(ff, deterministic=deterministic)))
+        logits = self.option_head(x.reshape(x.shape[0], -1))  # [B, K]
+        first_logits = self.first_head(nn.tanh(self.first_hidden(obs)))
+        return jnp.where(is_first[:, None], first_logits, logits)
+
+    def action_dist(self, obs, option):
+        """Mean and std [B, A] of the Gaussian P(a_t | s_t, o_t)."""
+        x = jnp.concatenate([obs, self._embed(option, self.detach_embeddings)], axis=-1)
+        for layer in self.decoder:
+            x = nn.relu(layer(x))
+        return nn.tanh(self.mean_head(x)), nn.softplus(self.std_head(x)) + MIN_STD
+
+    def q_values(self, obs):
+        """Q_O[s, .] [B, K]."""
+        x = obs
+        for layer in self.critic:
+            x = nn.tanh(layer(x))
+        return self.q_head(x)
+
+    def __call__(self, obs, prev_option, is_first, option):
+        return self.option_logits(obs, prev_option, is_first), self.action_dist(obs, option), self.q_values(obs)
+
+
+def option_value(option_logits: jax.Array, q_values: jax.Array) -> jax.Array:
+    """Vbar[s, o_prev] = sum_o P(o | s, o_prev) Q_O[s, o]; [..., K] -> [...]."""
+    return jnp.sum(jax.nn.softmax(option_logits, axis=-1) * q_values, axis=-1)
+
+
+class O2VCarry(NamedTuple):
+    prev_option: jax.Array  # [B] int32
+    is_first: jax.Array  # [B] bool, no o_{t-1} yet (episode start)
+
+
+@dataclass(frozen=True)
+class O2VAgent:
+    network: O2VNetwork
+    obs_size: int
+    loss_groups: tuple[str, ...] = ("option", "action")
+
+    @property
+    def num_options(self) -> int:
+        return self.network.num_options
+
+    def init(self, key):
+        dummy_obs = jnp.zeros((1, self.obs_size), jnp.float32)
+        zero = jnp.zeros((1,), jnp.int32)
+        return self.network.init(key, dummy_obs, zero, jnp.zeros((1,), bool), zero)
+
+    def initial_carry(self, num_envs: int) -> O2VCarry:
+        return O2VCarry(prev_option=jnp.zeros((num_envs,), jnp.int32), is_first=jnp.ones((num_envs,), bool))
+
+    def act(self, params, obs, carry: O2VCarry, key, deterministic: bool = False):
+        net = self.network
+        k_option, k_action = jax.random.split(key)
+        logits = net.apply(params, obs, carry.prev_option, carry.is_first, method=net.option_logits)
+        option = jnp.argmax(logits, -1) if deterministic else jax.random.categorical(k_option, logits)
+        option = option.astype(jnp.int32)
+        mean, std = net.apply(params, obs, option, method=net.action_dist)
+        action = mean if deterministic else mean + std * jax.random.normal(k_action, mean.shape)
+        q = net.apply(params, obs, method=net.q_values)
+        extras = {
+            "option": option,
+            "prev_option": carry.prev_option,
+            "is_first": carry.is_first,
+            "option_logp": losses.categorical_log_prob(logits, option),
+            "action_logp": losses.gaussian_log_prob(action, mean, std),
+            "vbar": option_value(logits, q),
+            "q_option": jnp.take_along_axis(q, option[:, None], axis=-1)[:, 0],
+        }
+        return action, extras
+
+    def next_carry(self, carry: O2VCarry, extras: dict, episode_end) -> O2VCarry:
+        return O2VCarry(prev_option=extras["option"], is_first=episode_end > 0)
+
+    def bootstrap_values(self, params, next_obs, extras):
+        net = self.network
+        option = extras["option"]
+        not_first = jnp.zeros(option.shape, bool)
+        logits = net.apply(params, next_obs, option, not_first, method=net.option_logits)
+        q = net.apply(params, next_obs, method=net.q_values)
+        return option_value(logits, q)
+
+    def targets(self, rewards, terminations, episode_ends, extras, bootstrap, hparams: HParams, normalize: bool):
+        def one(values):
+            est = gae_lib.gae(rewards, values, bootstrap, terminations, episode_ends, hparams.discount, hparams.gae_lambda)
+            adv = gae_lib.normalize(est.advantages) if normalize else est.advantages
+            return adv, est.returns
+
+        option_adv, option_ret = one(extras["vbar"])
+        action_adv, action_ret = one(extras["q_option"])
+        return {"option_adv": option_adv, "option_ret": option_ret, "action_adv": action_adv, "action_ret": action_ret}
+
+    def loss_terms(self, params, batch: Minibatch, hparams: HParams, key):
+        net = self.network
+        ex, tg = batch.extras, batch.targets
+        stochastic = net.dropout > 0
+        rngs = {"dropout": key} if stochastic else None
+        logits = net.apply(
+            params, batch.obs, ex["prev_option"], ex["is_first"], deterministic=not stochastic, rngs=rngs,
+            method=net.option_logits,
+        )
+        mean, std = net.apply(params, batch.obs, ex["option"], method=net.action_dist)
+        q = net.apply(params, batch.obs, method=net.q_values)
+
+        option_logp = losses.categorical_log_prob(logits, ex["option"])
+        option_pg, option_stats = losses.ppo_clip_objective(option_logp, ex["option_logp"], tg["option_adv"], hparams.clip_eps)
+        option_entropy = losses.categorical_entropy(logits).mean()
+        # The value loss trains the critic only: letting it move P(o|s,o_prev) would make the
+        # option policy chase the value targets instead of the advantage.
+        vbar = option_value(jax.lax.stop_gradient(logits), q)
+        option_value_loss = 0.5 * jnp.mean(jnp.square(vbar - tg["option_ret"]))
+
+        action_logp = losses.gaussian_log_prob(batch.action, mean, std)
+        action_pg, action_stats = losses.ppo_clip_objective(action_logp, ex["action_logp"], tg["action_adv"], hparams.clip_eps)
+        action_entropy = losses.gaussian_entropy(std).mean()
+        q_option = jnp.take_along_axis(q, ex["option"][:, None], axis=-1)[:, 0]
+        action_value_loss = 0.5 * jnp.mean(jnp.square(q_option - tg["action_ret"]))
+
+        terms = {
+            "option": option_pg - hparams.option_entropy_coef * option_entropy + hparams.value_coef * option_value_loss,
+            "action": action_pg - hparams.action_entropy_coef * action_entropy + hparams.value_coef * action_value_loss,
+        }
+        metrics = {
+            "option_pg_loss": option_pg,
+            "option_value_loss": option_value_loss,
+            "option_entropy": option_entropy,
+            "option_approx_kl": option_stats["approx_kl"],
+            "option_clip_frac": option_stats["clip_frac"],
+            "action_pg_loss": action_pg,
+            "action_value_loss": action_value_loss,
+            "action_entropy": action_entropy,
+            "action_approx_kl": action_stats["approx_kl"],
+            "action_clip_frac": action_stats["clip_frac"],
+            "action_std": std.mean(),
+        }
+        return terms, metrics
+
+    def rollout_metrics(self, extras: dict) -> dict:
+        option, prev, first = extras["option"], extras["prev_option"], extras["is_first"]
+        switches = jnp.sum((option != prev) & ~first) + jnp.sum(first)
+        usage = jnp.mean(jax.nn.one_hot(option, self.num_options), axis=tuple(range(option.ndim)))
+        out = {"option_duration": option.size / jnp.maximum(switches, 1)}
+        out.update({f"option_usage_{k}": usage[k] for k in range(self.num_options)})
+        return out
+
+
+def make_o2v_agent(config: TrainConfig, obs_size: int, action_size: int) -> O2VAgent:
+    network = O2VNetwork(
+        action_size=action_size,
+        num_options=config.num_options,
+        embed_dim=config.embed_dim,
+        num_heads=config.num_heads,
+        ff_dim=config.ff_dim,
+        hidden=tuple(config.hidden),
+        first_option_hidden=config.first_option_hidden,
+        dropout=config.dropout,
+        detach_embeddings=config.detach_embeddings,
+    )
+    return O2VAgent(network=network, obs_size=obs_size)

@@ -1,0 +1,165 @@
+"""Configuration: a frozen dataclass of static (shape-setting) settings and a small pytree of
+scalar hyperparameters that a sweep can vmap."""
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import flax.struct
+import jax.numpy as jnp
+
+UPDATE_MODES = ("joint", "alternating")
+
+
+class HParams(flax.struct.PyTreeNode):
+    """Scalar hyperparameters: leaves of a pytree, so `jax.vmap` can sweep them."""
+
+    learning_rate: float = 3e-4
+    clip_eps: float = 0.2
+    discount: float = 0.99
+    gae_lambda: float = 0.95
+    option_entropy_coef: float = 0.01
+    action_entropy_coef: float = 0.0
+    value_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    reward_scaling: float = 1.0
+
+    def as_arrays(self) -> "HParams":
+        return HParams(**{f.name: jnp.asarray(getattr(self, f.name), jnp.float32) for f in dataclasses.fields(self)})
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that fixes shapes or the program's structure (static under jit)."""
+
+    env: str = "ant"
+    """Environment name from `o2v_jax.envs.ENV_NAMES`."""
+    algo: str = "o2v"
+    """Agent name from `o2v_jax.agents.AGENT_NAMES`."""
+    total_steps: int = 500_000
+    """Environment steps per seed (rounded up to whole iterations)."""
+    num_envs: int = 128
+    """Parallel environments per seed."""
+    unroll_length: int = 64
+    """Steps per environment per iteration; num_envs * unroll_length samples feed one update."""
+    num_epochs: int = 4
+    """Passes over each batch."""
+    num_minibatches: int = 32
+    """Minibatches per epoch; must divide num_envs * unroll_length."""
+    episode_length: int = 1000
+    """Time limit; reaching it truncates the episode (bootstrapped, not terminal)."""
+    action_repeat: int = 1
+    """Physics steps per agent step."""
+    num_options: int = 4
+    """K, the number of options (rows of `option_embeddings`)."""
+    embed_dim: int = 40
+    """d, the width of an option embedding and of the encoder's tokens."""
+    num_heads: int = 1
+    """Attention heads of the option-policy encoder; must divide embed_dim."""
+    ff_dim: int = 50
+    """Hidden width of the encoder's feed-forward block."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden widths of the action decoder and the critic."""
+    first_option_hidden: int = 64
+    """Hidden width of the first-step option head P(o_0 | s_0)."""
+    dropout: float = 0.0
+    """Dropout in the encoder during updates (authors: 0.2; here 0 keeps PPO's ratio on-policy)."""
+    detach_embeddings: bool = True
+    """Stop gradients from the decoder and critic into the embeddings (the authors' choice)."""
+    update_mode: str = "joint"
+    """'joint': one loss for both policies; 'alternating': option epochs, then action epochs (authors)."""
+    bootstrap_truncation: bool = True
+    """Bootstrap at time limits (True) or treat them as terminal like the authors (False)."""
+    normalize_observations: bool = True
+    """Running mean/std normalisation of observations inside the loop."""
+    normalize_advantages: bool = True
+    """Standardise each advantage over the whole batch (authors' choice)."""
+    iterations_per_chunk: int = 0
+    """Iterations per jitted chunk between host logs; 0 picks about 20 log points per run."""
+    seed: int = 0
+    """Base PRNG seed; seed i of a vmapped run uses fold_in(seed, i)."""
+    num_seeds: int = 1
+    """Independent seeds trained together under `jax.vmap`."""
+    hparams: HParams = field(default_factory=HParams)
+    """Scalar hyperparameters (vmappable)."""
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.unroll_length
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.batch_size * self.action_repeat
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, -(-self.total_steps // self.steps_per_iteration))
+
+    @property
+    def chunk_iterations(self) -> int:
+        if self.iterations_per_chunk > 0:
+            return min(self.iterations_per_chunk, self.num_iterations)
+        return max(1, self.num_iterations // 20)
+
+    @property
+    def num_chunks(self) -> int:
+        return -(-self.num_iterations // self.chunk_iterations)
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot run; raised before anything is compiled."""
+
+
+def validate(config: TrainConfig) -> None:
+    from o2v_jax.agents import AGENT_NAMES
+    from o2v_jax.envs import ENV_NAMES
+
+    if config.env not in ENV_NAMES:
+        raise ConfigError(f"unknown env {config.env!r}; valid: {', '.join(ENV_NAMES)}")
+    if config.algo not in AGENT_NAMES:
+        raise ConfigError(f"unknown algo {config.algo!r}; valid: {', '.join(AGENT_NAMES)}")
+    positive = (
+        "total_steps num_envs unroll_length num_epochs num_minibatches episode_length "
+        "action_repeat num_options embed_dim num_heads ff_dim first_option_hidden num_seeds"
+    ).split()
+    for name in positive:
+        if getattr(config, name) <= 0:
+            raise ConfigError(f"{name} must be positive, got {getattr(config, name)}")
+    if config.iterations_per_chunk < 0:
+        raise ConfigError("iterations_per_chunk must be >= 0")
+    if any(h <= 0 for h in config.hidden) or not config.hidden:
+        raise ConfigError(f"hidden widths must be positive, got {config.hidden}")
+    if config.batch_size % config.num_minibatches:
+        raise ConfigError(
+            f"num_envs * unroll_length = {config.batch_size} is not divisible by "
+            f"num_minibatches = {config.num_minibatches}"
+        )
+    if config.embed_dim % config.num_heads:
+        raise ConfigError(f"embed_dim {config.embed_dim} is not divisible by num_heads {config.num_heads}")
+    if config.update_mode not in UPDATE_MODES:
+        raise ConfigError(f"unknown update_mode {config.update_mode!r}; valid: {', '.join(UPDATE_MODES)}")
+    if not 0.0 <= config.dropout < 1.0:
+        raise ConfigError(f"dropout must be in [0, 1), got {config.dropout}")
+    hp = config.hparams
+    if not 0.0 < hp.discount <= 1.0 or not 0.0 <= hp.gae_lambda <= 1.0:
+        raise ConfigError("discount must be in (0, 1] and gae_lambda in [0, 1]")
+    if hp.learning_rate <= 0 or hp.clip_eps <= 0 or hp.max_grad_norm <= 0:
+        raise ConfigError("learning_rate, clip_eps and max_grad_norm must be positive")
+
+
+def to_dict(config: TrainConfig) -> dict:
+    out = dataclasses.asdict(config)
+    out["hparams"] = {f.name: getattr(config.hparams, f.name) for f in dataclasses.fields(config.hparams)}
+    out["hidden"] = list(config.hidden)
+    return out
+
+
+def from_dict(data: dict) -> TrainConfig:
+    data = dict(data)
+    data["hparams"] = HParams(**data.get("hparams", {}))
+    data["hidden"] = tuple(data.get("hidden", (64, 64)))
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    return TrainConfig(**{k: v for k, v in data.items() if k in known})

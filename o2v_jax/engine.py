@@ -1,0 +1,238 @@
+"""The training engine: rollout scan -> targets -> epoch/minibatch scan, all in one jitted
+function. `make_train(config)` returns a `Trainer` whose `init(key)`, `train_chunk(state)` and
+`train(key)` are pure, so `jax.jit(jax.vmap(trainer.train))(keys)` trains several seeds at once.
+The engine never asks which agent it runs: see `o2v_jax.agents.base.Agent`.
+"""
+
+import collections
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from o2v_jax import normalizer
+from o2v_jax.agents import make_agent
+from o2v_jax.agents.base import Minibatch
+from o2v_jax.config import HParams, TrainConfig, validate
+from o2v_jax.envs import make_env, wrap_for_training
+
+
+class EpisodeStats(NamedTuple):
+    ret: jax.Array  # [B] undiscounted, unscaled return of the running episode
+    length: jax.Array  # [B] steps of the running episode
+
+
+class TrainState(flax.struct.PyTreeNode):
+    params: Any
+    opt_state: Any
+    obs_stats: normalizer.RunningStats
+    env_state: Any  # brax State, leaves [B, ...]
+    agent_carry: Any  # agent-defined, leaves [B, ...]
+    episode: EpisodeStats
+    hparams: HParams  # scalars; in the state so sweeps can vmap them and checkpoints keep them
+    key: jax.Array
+    iteration: jax.Array  # [] int32, iterations done
+
+
+class Transition(NamedTuple):
+    obs: jax.Array  # [T, B, obs] raw observation the action was taken at
+    next_obs: jax.Array  # [T, B, obs] raw true next observation (before any auto-reset)
+    action: jax.Array  # [T, B, act] sampled, unclipped
+    reward: jax.Array  # [T, B] unscaled
+    termination: jax.Array  # [T, B] 1: next_obs is terminal
+    episode_end: jax.Array  # [T, B] 1: terminated or truncated, obs[t+1] is a reset
+    extras: dict  # agent's, [T, B]
+
+
+class RolloutCarry(NamedTuple):
+    env_state: Any
+    agent_carry: Any
+    episode: EpisodeStats
+
+
+def _flatten_time(tree):
+    return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tree)
+
+
+def clip_by_global_norm(grads, max_norm):
+    norm = optax.global_norm(grads)
+    scale = jnp.minimum(1.0, max_norm / (norm + 1e-6))
+    return jax.tree.map(lambda g: g * scale, grads), norm
+
+
+@dataclass(frozen=True)
+class Trainer:
+    config: TrainConfig
+    env: Any  # wrapped, vectorised
+    agent: Any
+    optimizer: optax.GradientTransformation
+    obs_size: int
+    action_size: int
+    trace_counts: collections.Counter = field(default_factory=collections.Counter, compare=False, hash=False)
+
+    # ---- initial state --------------------------------------------------------------------
+    def init(self, key: jax.Array, hparams: HParams | None = None) -> TrainState:
+        k_params, k_env, k_next = jax.random.split(key, 3)
+        params = self.agent.init(k_params)
+        env_state = self.env.reset(k_env)
+        n = self.config.num_envs
+        return TrainState(
+            params=params,
+            opt_state=self.optimizer.init(params),
+            obs_stats=normalizer.RunningStats.create(self.obs_size),
+            env_state=env_state,
+            agent_carry=self.agent.initial_carry(n),
+            episode=EpisodeStats(ret=jnp.zeros((n,), jnp.float32), length=jnp.zeros((n,), jnp.float32)),
+            hparams=(hparams or self.config.hparams).as_arrays(),
+            key=k_next,
+            iteration=jnp.zeros((), jnp.int32),
+        )
+
+    def normalize(self, stats, obs):
+        return normalizer.normalize(stats, obs) if self.config.normalize_observations else obs
+
+    # ---- rollout --------------------------------------------------------------------------
+    def env_step(self, params, obs_stats, carry: RolloutCarry, key):
+        obs = carry.env_state.obs
+        action, extras = self.agent.act(params, self.normalize(obs_stats, obs), carry.agent_carry, key)
+        nxt = self.env.step(carry.env_state, jnp.clip(action, -1.0, 1.0))
+        end = nxt.done
+        termination = end * (1.0 - nxt.info["truncation"])
+        ep_ret = carry.episode.ret + nxt.reward
+        ep_len = carry.episode.length + self.config.action_repeat
+        finished = {
+            "episode_return_sum": jnp.sum(end * ep_ret),
+            "episode_length_sum": jnp.sum(end * ep_len),
+            "episode_count": jnp.sum(end),
+        }
+        new_carry = RolloutCarry(
+            env_state=nxt,
+            agent_carry=self.agent.next_carry(carry.agent_carry, extras, end),
+            episode=EpisodeStats(ret=jnp.where(end > 0, 0.0, ep_ret), length=jnp.where(end > 0, 0.0, ep_len)),
+        )
+        transition = Transition(obs, nxt.info["final_obs"], action, nxt.reward, termination, end, extras)
+        return new_carry, (transition, finished)
+
+    def rollout(self, state: TrainState, key):
+        def body(carry, k):
+            return self.env_step(state.params, state.obs_stats, carry, k)
+
+        keys = jax.random.split(key, self.config.unroll_length)
+        carry = RolloutCarry(state.env_state, state.agent_carry, state.episode)
+        carry, (traj, finished) = jax.lax.scan(body, carry, keys)
+        return carry, traj, jax.tree.map(jnp.sum, finished)
+
+    # ---- update ---------------------------------------------------------------------------
+    def minibatch_step(self, groups, hparams, carry, xs):
+        params, opt_state = carry
+        batch, key = xs
+
+        def loss_fn(p):
+            terms, metrics = self.agent.loss_terms(p, batch, hparams, key)
+            return sum(terms[g] for g in groups), metrics
+
+        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        grads, grad_norm = clip_by_global_norm(grads, hparams.max_grad_norm)
+        updates, opt_state = self.optimizer.update(grads, opt_state, params)
+        params = optax.apply_updates(params, jax.tree.map(lambda u: -hparams.learning_rate * u, updates))
+        return (params, opt_state), dict(metrics, loss=loss, grad_norm=grad_norm)
+
+    def epoch(self, groups, hparams, batch, carry, key):
+        cfg = self.config
+        k_perm, k_mb = jax.random.split(key)
+        perm = jax.random.permutation(k_perm, cfg.batch_size)
+        shuffled = jax.tree.map(lambda x: x[perm].reshape((cfg.num_minibatches, -1) + x.shape[1:]), batch)
+        keys = jax.random.split(k_mb, cfg.num_minibatches)
+        step = lambda c, xs: self.minibatch_step(groups, hparams, c, xs)
+        return jax.lax.scan(step, carry, (shuffled, keys))
+
+    def update(self, params, opt_state, batch: Minibatch, hparams, key):
+        if self.config.update_mode == "joint":
+            phases = (tuple(self.agent.loss_groups),)
+        else:
+            phases = tuple((g,) for g in self.agent.loss_groups)
+        carry, all_metrics = (params, opt_state), []
+        for groups, k in zip(phases, jax.random.split(key, len(phases))):
+            body = lambda c, kk: self.epoch(groups, hparams, batch, c, kk)
+            carry, metrics = jax.lax.scan(body, carry, jax.random.split(k, self.config.num_epochs))
+            all_metrics.append(jax.tree.map(jnp.mean, metrics))
+        merged = jax.tree.map(lambda *m: jnp.mean(jnp.stack(m)), *all_metrics)
+        return carry[0], carry[1], merged
+
+    # ---- one iteration --------------------------------------------------------------------
+    def iteration(self, state: TrainState, _=None):
+        cfg, hp = self.config, state.hparams
+        key, k_roll, k_update, k_reset = jax.random.split(state.key, 4)
+        carry, traj, finished = self.rollout(state, k_roll)
+
+        obs = self.normalize(state.obs_stats, traj.obs)
+        next_obs = self.normalize(state.obs_stats, traj.next_obs)
+        flat_extras = _flatten_time(traj.extras)
+        bootstrap = self.agent.bootstrap_values(state.params, _flatten_time(next_obs), flat_extras)
+        bootstrap = bootstrap.reshape(traj.reward.shape)
+        termination = traj.termination if cfg.bootstrap_truncation else traj.episode_end
+        targets = self.agent.targets(
+            traj.reward * hp.reward_scaling, termination, traj.episode_end, traj.extras, bootstrap, hp,
+            cfg.normalize_advantages,
+        )
+        batch = Minibatch(obs=_flatten_time(obs), action=_flatten_time(traj.action), extras=flat_extras,
+                          targets=_flatten_time(targets))
+        params, opt_state, metrics = self.update(state.params, state.opt_state, batch, hp, k_update)
+
+        obs_stats = normalizer.update(state.obs_stats, traj.obs) if cfg.normalize_observations else state.obs_stats
+        env_state = self.env.refresh_resets(carry.env_state, k_reset)
+        metrics.update(self.agent.rollout_metrics(traj.extras))
+        metrics.update(finished)
+        metrics["reward_mean"] = jnp.mean(traj.reward)
+        new_state = state.replace(
+            params=params, opt_state=opt_state, obs_stats=obs_stats, env_state=env_state,
+            agent_carry=carry.agent_carry, episode=carry.episode, key=key, iteration=state.iteration + 1,
+        )
+        return new_state, metrics
+
+    # ---- chunks and whole runs ------------------------------------------------------------
+    def train_chunk(self, state: TrainState, num_iterations: int | None = None):
+        """`num_iterations` (default: config.chunk_iterations) iterations; metrics summarised."""
+        self.trace_counts["train_chunk"] += 1
+        n = num_iterations or self.config.chunk_iterations
+        state, metrics = jax.lax.scan(self.iteration, state, None, length=n)
+        return state, summarize(metrics)
+
+    def train(self, key: jax.Array, hparams: HParams | None = None):
+        """A whole run from a key: init, then every iteration. Returns (state, per-chunk metrics)."""
+        state = self.init(key, hparams)
+        chunk = lambda s, _: self.train_chunk(s)
+        return jax.lax.scan(chunk, state, None, length=self.config.num_chunks)
+
+
+SUM_KEYS = ("episode_return_sum", "episode_length_sum", "episode_count")
+
+
+def summarize(metrics: dict) -> dict:
+    """[n_iter] metrics of a chunk -> scalars: means, except finished-episode statistics."""
+    out = {k: jnp.mean(v) for k, v in metrics.items() if k not in SUM_KEYS}
+    count = jnp.sum(metrics["episode_count"])
+    safe = jnp.maximum(count, 1.0)
+    nan = jnp.asarray(jnp.nan, jnp.float32)
+    out["episode_return"] = jnp.where(count > 0, jnp.sum(metrics["episode_return_sum"]) / safe, nan)
+    out["episode_length"] = jnp.where(count > 0, jnp.sum(metrics["episode_length_sum"]) / safe, nan)
+    out["episode_count"] = count
+    return out
+
+
+def make_optimizer() -> optax.GradientTransformation:
+    # Clipping and the learning rate are applied by the engine from the HParams pytree, so a
+    # sweep can vmap them; Adam's eps (the authors' 1e-5) is structural.
+    return optax.scale_by_adam(eps=1e-5)
+
+
+def make_train(config: TrainConfig) -> Trainer:
+    validate(config)
+    base_env = make_env(config.env)
+    env = wrap_for_training(base_env, config.num_envs, config.episode_length, config.action_repeat)
+    agent = make_agent(config, base_env.observation_size, base_env.action_size)
+    return Trainer(config=config, env=env, agent=agent, optimizer=make_optimizer(),
+                   obs_size=base_env.observation_size, action_size=base_env.action_size)

@@ -1,0 +1,49 @@
+"""Names -> environment factories."""
+
+import contextlib
+import io
+import warnings
+from typing import Callable
+
+# mujoco.mjx prints "Failed to import warp" to stdout when the optional MuJoCo Warp backend is
+# absent; we use MJX's JAX implementation, so that line is noise in every run and test log.
+with contextlib.redirect_stdout(io.StringIO()):
+    import mujoco.mjx  # noqa: F401
+from brax import envs as brax_envs
+from brax.envs.base import Env
+
+warnings.filterwarnings("ignore", message="Brax System, piplines and environments are not actively")
+
+from o2v_jax.envs.swimmer import MjxSwimmer
+from o2v_jax.envs.toy import PointGoals
+
+# Brax names of the paper's ten MuJoCo tasks, all on the MJX backend.
+BRAX_MJX = (
+    "ant",
+    "halfcheetah",
+    "hopper",
+    "walker2d",
+    "humanoid",
+    "humanoidstandup",
+    "reacher",
+    "inverted_pendulum",
+    "inverted_double_pendulum",
+)
+
+
+def _brax(name: str) -> Callable[..., Env]:
+    return lambda **kw: brax_envs.get_environment(name, backend="mjx", **kw)
+
+
+_FACTORIES: dict[str, Callable[..., Env]] = {name: _brax(name) for name in BRAX_MJX}
+_FACTORIES["swimmer"] = lambda **kw: MjxSwimmer(**kw)
+_FACTORIES["point_goals"] = lambda **kw: PointGoals(**kw)
+
+ENV_NAMES = tuple(sorted(_FACTORIES))
+
+
+def make_env(name: str, **kwargs) -> Env:
+    """The unwrapped single-instance environment called `name`."""
+    if name not in _FACTORIES:
+        raise KeyError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")
+    return _FACTORIES[name](**kwargs)

@@ -1,0 +1,54 @@
+"""Generalised advantage estimation, written as lambda-returns so that the bootstrap value of
+step t may differ from the value of step t+1 (the case at episode ends, time limits, and for
+the two augmented MDPs of Option2Vec)."""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class AdvantageEstimate(NamedTuple):
+    advantages: jax.Array  # [T, B]
+    returns: jax.Array  # [T, B] lambda-returns, the value targets
+
+
+def gae(
+    rewards: jax.Array,  # [T, B]
+    values: jax.Array,  # [T, B] V(x_t) of the state the action was taken in
+    bootstrap_values: jax.Array,  # [T, B] V(x'_t) of the true next state (pre-reset)
+    terminations: jax.Array,  # [T, B] 1 where x'_t is terminal (no bootstrap)
+    episode_ends: jax.Array,  # [T, B] 1 where x_{t+1} starts a new episode (terminated or truncated)
+    discount: float | jax.Array,
+    gae_lambda: float | jax.Array,
+) -> AdvantageEstimate:
+    """lambda-return G_t = r_t + g_t [(1 - l_t) V'_t + l_t G_{t+1}], advantage G_t - V_t.
+
+    g_t = discount * (1 - termination_t); l_t = lambda * (1 - episode_end_t), so the recursion
+    never crosses an episode boundary and a time limit still bootstraps from V'_t. When
+    V'_t == V_{t+1} inside episodes this is exactly the usual GAE recursion
+    A_t = delta_t + discount * lambda * A_{t+1}.
+    """
+    dtype = rewards.dtype
+    discounts = discount * (1.0 - terminations.astype(dtype))
+    lambdas = gae_lambda * (1.0 - episode_ends.astype(dtype))
+
+    def backward(next_return, xs):
+        reward, disc, lam, boot = xs
+        ret = reward + disc * ((1.0 - lam) * boot + lam * next_return)
+        return ret, ret
+
+    # The last step has no G_{T}: lambdas[-1] is forced to 0 so the initial carry is unused.
+    lambdas = lambdas.at[-1].set(0.0)
+    _, returns = jax.lax.scan(
+        backward,
+        jnp.zeros_like(rewards[0]),
+        (rewards, discounts, lambdas, bootstrap_values),
+        reverse=True,
+    )
+    returns = jax.lax.stop_gradient(returns)
+    return AdvantageEstimate(advantages=returns - values, returns=returns)
+
+
+def normalize(x: jax.Array, eps: float = 1e-8) -> jax.Array:
+    return (x - x.mean()) / (x.std() + eps)

@@ -1,0 +1,44 @@
+"""Pure loss pieces shared by the agents: PPO's clipped surrogate, Gaussian log-likelihood."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+
+def ppo_clip_objective(
+    logp_new: jax.Array,  # [N]
+    logp_old: jax.Array,  # [N]
+    advantages: jax.Array,  # [N]
+    clip_eps: float | jax.Array,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Negated clipped surrogate (a loss to minimise) and its diagnostics."""
+    log_ratio = logp_new - logp_old
+    ratio = jnp.exp(log_ratio)
+    unclipped = ratio * advantages
+    clipped = jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantages
+    loss = -jnp.mean(jnp.minimum(unclipped, clipped))
+    # (ratio - 1) - log ratio: the low-variance, non-negative KL estimator (Schulman's k3).
+    approx_kl = jnp.mean((ratio - 1.0) - log_ratio)
+    clip_frac = jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32))
+    return loss, {"approx_kl": approx_kl, "clip_frac": clip_frac}
+
+
+def gaussian_log_prob(x: jax.Array, mean: jax.Array, std: jax.Array) -> jax.Array:
+    """Diagonal Gaussian log-density summed over the last axis."""
+    z = (x - mean) / std
+    return jnp.sum(-0.5 * jnp.square(z) - jnp.log(std) - 0.5 * math.log(2 * math.pi), axis=-1)
+
+
+def gaussian_entropy(std: jax.Array) -> jax.Array:
+    return jnp.sum(jnp.log(std) + 0.5 * (1.0 + math.log(2 * math.pi)), axis=-1)
+
+
+def categorical_log_prob(logits: jax.Array, index: jax.Array) -> jax.Array:
+    logp = jax.nn.log_softmax(logits, axis=-1)
+    return jnp.take_along_axis(logp, index[..., None], axis=-1)[..., 0]
+
+
+def categorical_entropy(logits: jax.Array) -> jax.Array:
+    logp = jax.nn.log_softmax(logits, axis=-1)
+    return -jnp.sum(jnp.exp(logp) * logp, axis=-1)

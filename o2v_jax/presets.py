@@ -1,0 +1,69 @@
+"""Per-environment default configurations.
+
+Two families: `cpu` (the paper's protocol at a size two CPU cores finish in minutes: 8192
+samples per update, 1M steps, gamma 0.99, lambda 0.95) and `gpu` (Brax scale: thousands of envs,
+tens of millions of steps, Brax's tuned PPO settings per task where Brax published them).
+"""
+
+from dataclasses import replace
+
+from o2v_jax.config import HParams, TrainConfig
+
+
+def cpu_base(env: str) -> TrainConfig:
+    return TrainConfig(
+        env=env, total_steps=1_000_000, num_envs=128, unroll_length=64, num_epochs=4, num_minibatches=32,
+        hparams=HParams(discount=0.99, gae_lambda=0.95, clip_eps=0.2, learning_rate=3e-4),
+    )
+
+
+def gpu_base(env: str) -> TrainConfig:
+    # Brax's ant settings: 4096 envs x 80 steps (Brax: 32 minibatches of 2048 x unroll 5),
+    # 4 epochs, clip 0.3, discount 0.97, reward scaling 10, entropy 1e-2.
+    return TrainConfig(
+        env=env, total_steps=50_000_000, num_envs=4096, unroll_length=80, num_epochs=4, num_minibatches=32,
+        hparams=HParams(discount=0.97, gae_lambda=0.95, clip_eps=0.3, learning_rate=3e-4,
+                        reward_scaling=10.0, action_entropy_coef=1e-2, option_entropy_coef=1e-2),
+    )
+
+
+def _hp(config: TrainConfig, **kw) -> TrainConfig:
+    return replace(config, hparams=replace(config.hparams, **kw))
+
+
+def point_goals(accelerator: bool) -> TrainConfig:
+    base = TrainConfig(
+        env="point_goals", total_steps=30_720, num_envs=16, unroll_length=32, num_epochs=4, num_minibatches=4,
+        episode_length=50, iterations_per_chunk=10, hparams=HParams(discount=0.95, learning_rate=1e-3),
+    )
+    return replace(base, num_envs=1024, total_steps=2_000_000, iterations_per_chunk=0) if accelerator else base
+
+
+# Brax's published PPO settings (brax/training/learner notebook) expressed as (num_envs,
+# unroll_length, epochs, total_steps, hparams); tasks Brax tuned only for SAC keep gpu_base.
+_GPU_OVERRIDES = {
+    "halfcheetah": dict(num_envs=2048, unroll_length=160, num_epochs=8,
+                        hp=dict(discount=0.95, reward_scaling=1.0, action_entropy_coef=1e-3)),
+    "humanoid": dict(num_envs=2048, unroll_length=160, num_epochs=8,
+                     hp=dict(discount=0.97, reward_scaling=0.1, action_entropy_coef=1e-3)),
+    "humanoidstandup": dict(num_envs=2048, unroll_length=240, num_epochs=8, total_steps=100_000_000,
+                            hp=dict(discount=0.97, reward_scaling=0.1, learning_rate=6e-4)),
+    "reacher": dict(num_envs=2048, unroll_length=200, num_epochs=8, action_repeat=4,
+                    hp=dict(discount=0.95, reward_scaling=5.0, action_entropy_coef=1e-3)),
+    "inverted_pendulum": dict(num_envs=2048, unroll_length=80, total_steps=2_000_000),
+    "inverted_double_pendulum": dict(num_envs=2048, unroll_length=80, total_steps=20_000_000),
+    "hopper": dict(hp=dict(reward_scaling=1.0, action_entropy_coef=1e-3)),
+    "walker2d": dict(hp=dict(reward_scaling=1.0, action_entropy_coef=1e-3)),
+    "swimmer": dict(hp=dict(reward_scaling=1.0, discount=0.995, action_entropy_coef=1e-3)),
+}
+
+
+def preset(env: str, accelerator: bool) -> TrainConfig:
+    """The default configuration for `env` on a CPU (accelerator=False) or a GPU."""
+    if env == "point_goals":
+        return point_goals(accelerator)
+    if not accelerator:
+        return cpu_base(env)
+    override = dict(_GPU_OVERRIDES.get(env, {}))
+    hp = override.pop("hp", {})
+    return _hp(replace(gpu_base(env), **override), **hp)
