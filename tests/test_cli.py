@@ -1,0 +1,65 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from o2v_jax.config import ConfigError
+from o2v_jax.train import build_parser, config_from_args
+
+
+def run_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "o2v_jax.train", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=300, env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
+
+
+def test_cli_tiny_run_writes_its_files(tmp_path):
+    out = tmp_path / "run"
+    proc = run_cli("--env", "point_goals", "--total-steps", "1024", "--num-envs", "8", "--unroll-length", "16",
+                   "--num-minibatches", "2", "--iterations-per-chunk", "2", "--num-seeds", "2",
+                   "--out", str(out), "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert "env=point_goals" in proc.stdout and "num_envs=8" in proc.stdout
+    config = json.loads((out / "config.json").read_text())
+    assert config["env"] == "point_goals" and config["num_envs"] == 8 and config["num_seeds"] == 2
+    lines = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [l["step"] for l in lines] == [256, 512, 768, 1024]
+    for key in ("step", "wall_time_s", "sps", "episode_return", "loss", "option_pg_loss", "action_pg_loss",
+                "option_entropy", "option_duration", "option_usage_0", "option_clip_frac", "action_approx_kl"):
+        assert key in lines[-1], key
+    assert len(lines[-1]["episode_return_per_seed"]) == 2
+    assert (out / "params.msgpack").stat().st_size > 1000
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == 1024 and summary["compile_s"] > 0
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--env", "antt"], "unknown env 'antt'; valid: ant,"),
+        (["--algo", "sac"], "unknown algo 'sac'; valid: o2v"),
+        (["--num-envs", "0"], "num_envs must be positive"),
+        (["--num-minibatches", "7"], "not divisible by num_minibatches = 7"),
+        (["--embed-dim", "10", "--num-heads", "3"], "not divisible by num_heads"),
+        (["--hidden", "64,x"], "--hidden must be comma-separated integers"),
+    ],
+)
+def test_bad_input_fails_fast_with_one_line(args, message):
+    proc = run_cli(*args, "--out", "/nonexistent/never-written")
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert message in proc.stderr
+    assert proc.stderr.strip().count("\n") == 0
+
+
+def test_defaults_follow_the_device():
+    args = build_parser().parse_args(["--env", "ant"])
+    cpu = config_from_args(args, accelerator=False)
+    gpu = config_from_args(args, accelerator=True)
+    assert cpu.num_envs * cpu.unroll_length == 8192 and cpu.total_steps == 1_000_000
+    assert gpu.num_envs == 4096 and gpu.total_steps >= 10_000_000
+    args = build_parser().parse_args(["--env", "ant", "--lr", "1e-3", "--num-envs", "256", "--preset", "gpu"])
+    cfg = config_from_args(args, accelerator=False)
+    assert cfg.hparams.learning_rate == 1e-3 and cfg.num_envs == 256 and cfg.total_steps >= 10_000_000
+    with pytest.raises(ConfigError):
+        config_from_args(build_parser().parse_args(["--env", "ant", "--discount", "1.5"]), accelerator=False)

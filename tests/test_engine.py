@@ -1,0 +1,92 @@
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from o2v_jax.config import HParams, TrainConfig
+from o2v_jax.engine import make_train
+from o2v_jax.presets import preset
+
+TINY = TrainConfig(env="point_goals", num_envs=8, unroll_length=16, num_minibatches=4, num_epochs=2,
+                   episode_length=20, total_steps=8 * 16 * 4, iterations_per_chunk=2, num_options=3,
+                   embed_dim=8, hidden=(16, 16), ff_dim=8, first_option_hidden=8)
+
+
+def finite(tree):
+    return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(tree))
+
+
+def test_update_step_compiles_once():
+    trainer = make_train(TINY)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    chunk = jax.jit(trainer.train_chunk)
+    for _ in range(3):
+        state, metrics = chunk(state)
+    assert trainer.trace_counts["train_chunk"] == 1
+    assert chunk._cache_size() == 1
+    assert int(state.iteration) == 6
+    assert finite(metrics) or np.isnan(metrics["episode_return"])  # nan only if no episode ended
+    assert finite(state.params)
+
+
+def test_alternating_update_mode_runs_and_differs_from_joint():
+    key = jax.random.PRNGKey(1)
+    out = {}
+    for mode in ("joint", "alternating"):
+        trainer = make_train(replace(TINY, update_mode=mode))
+        state, metrics = jax.jit(trainer.train)(key)
+        assert finite(state.params)
+        out[mode] = state.params["params"]["option_embeddings"]
+    assert float(jnp.abs(out["joint"] - out["alternating"]).max()) > 1e-6
+
+
+def test_vmapped_seeds_match_single_runs():
+    trainer = make_train(TINY)
+    keys = jax.random.split(jax.random.PRNGKey(2), 2)
+    both, _ = jax.jit(jax.vmap(trainer.train))(keys)
+    one, _ = jax.jit(trainer.train)(keys[1])
+    for a, b in zip(jax.tree.leaves(both.params), jax.tree.leaves(one.params)):
+        np.testing.assert_allclose(a[1], b, rtol=2e-4, atol=2e-5)
+    diff = jax.tree.map(lambda x: float(jnp.abs(x[0] - x[1]).max()), both.params)
+    assert max(jax.tree.leaves(diff)) > 1e-4  # different seeds learn different things
+
+
+def test_hparams_sweep_vmaps_over_learning_rate():
+    trainer = make_train(TINY)
+    hps = jax.tree.map(lambda *x: jnp.stack(x), HParams(learning_rate=0.0).as_arrays(),
+                       HParams(learning_rate=1e-3).as_arrays())
+    init = jax.jit(jax.vmap(trainer.init, in_axes=(None, 0)))(jax.random.PRNGKey(3), hps)
+    final, _ = jax.jit(jax.vmap(trainer.train_chunk))(init)
+    moved = jax.tree.map(lambda a, b: jnp.abs(a - b).max(axis=tuple(range(1, a.ndim))), final.params, init.params)
+    moved = np.max(np.stack(jax.tree.leaves(moved)), axis=0)
+    assert moved[0] == 0.0 and moved[1] > 1e-4
+
+
+def test_o2v_learns_point_goals():
+    """From a fixed seed, the preset's 30k steps lift the return from a random policy's ~1.5 to
+    most of the ~10 an optimal shuttle earns in 50 steps."""
+    config = preset("point_goals", accelerator=False)
+    trainer = make_train(config)
+    _, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+    returns = np.asarray(metrics["episode_return"])
+    assert returns[0] < 4.0
+    assert returns[-1] > 8.0, returns
+    assert float(metrics["option_duration"][-1]) > 1.0
+
+
+def test_mjx_ant_smoke():
+    config = TrainConfig(env="ant", num_envs=4, unroll_length=8, num_minibatches=2, num_epochs=1,
+                         total_steps=64, iterations_per_chunk=1)
+    trainer = make_train(config)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    chunk = jax.jit(trainer.train_chunk)
+    for _ in range(2):
+        state, metrics = chunk(state)
+    assert chunk._cache_size() == 1  # Brax's weak-typed state would force a second compile
+    for name in ("loss", "option_pg_loss", "action_pg_loss", "option_value_loss", "grad_norm", "reward_mean",
+                 "option_duration", "option_entropy"):
+        assert np.isfinite(metrics[name]), name
+    assert finite(state.params) and finite(state.obs_stats)
+    assert float(state.obs_stats.count) == 2 * 4 * 8

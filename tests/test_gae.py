@@ -1,0 +1,96 @@
+import chex
+import jax.numpy as jnp
+import numpy as np
+from absl.testing import parameterized
+
+from o2v_jax.gae import gae, normalize
+
+
+def python_gae(rewards, values, bootstrap, terminations, ends, discount, lam):
+    """Plain loop, written from the definition: TD errors against the bootstrap value, summed
+    with weight (discount*lambda)^k inside an episode, with the correction term
+    V'_t - V_{t+1} whenever the recursion continues (zero in ordinary GAE)."""
+    T, B = rewards.shape
+    adv = np.zeros((T, B))
+    for b in range(B):
+        for t in range(T):
+            total, weight, k = 0.0, 1.0, t
+            while True:
+                disc = discount * (1.0 - terminations[k, b])
+                delta = rewards[k, b] + disc * bootstrap[k, b] - values[k, b]
+                total += weight * delta
+                continues = k + 1 < T and ends[k, b] == 0
+                if not continues:
+                    break
+                # G_{k+1} enters with weight disc*lambda, V'_k was already counted fully.
+                total += weight * disc * lam * (values[k + 1, b] - bootstrap[k, b])
+                weight *= disc * lam
+                k += 1
+            adv[t, b] = total
+    return adv
+
+
+def make_case(seed, T=9, B=3):
+    rng = np.random.default_rng(seed)
+    rewards = rng.normal(size=(T, B))
+    values = rng.normal(size=(T, B))
+    bootstrap = rng.normal(size=(T, B))
+    ends = np.zeros((T, B))
+    terms = np.zeros((T, B))
+    ends[2, 0] = terms[2, 0] = 1.0  # termination
+    ends[5, 1] = 1.0  # truncation: episode ends, bootstrap kept
+    ends[3, 2] = terms[3, 2] = 1.0
+    ends[7, 2] = 1.0
+    return rewards, values, bootstrap, terms, ends
+
+
+class GaeTest(parameterized.TestCase):
+    @chex.variants(with_jit=True, without_jit=True)
+    @parameterized.parameters(0, 1, 2)
+    def test_matches_python_loop(self, seed):
+        r, v, bv, term, end = make_case(seed)
+        f = self.variant(lambda *a: gae(*a, 0.97, 0.9))
+        out = f(*(jnp.asarray(x, jnp.float32) for x in (r, v, bv, term, end)))
+        expected = python_gae(r, v, bv, term, end, 0.97, 0.9)
+        chex.assert_shape(out.advantages, r.shape)
+        np.testing.assert_allclose(out.advantages, expected, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(out.returns, expected + v, rtol=1e-4, atol=1e-4)
+
+    def test_reduces_to_textbook_recursion(self):
+        """With V'_t = V_{t+1} inside episodes: A_t = delta_t + g*l*(1-done_t)*A_{t+1}."""
+        r, v, _, term, end = make_case(3)
+        last = np.random.default_rng(4).normal(size=v.shape[1])
+        bv = np.concatenate([v[1:], last[None]], 0)
+        # at episode ends the textbook form bootstraps with whatever V' is given
+        bv[end > 0] = np.random.default_rng(5).normal(size=int(end.sum()))
+        g, lam = 0.99, 0.95
+        expected = np.zeros_like(r)
+        acc = np.zeros(r.shape[1])
+        for t in reversed(range(r.shape[0])):
+            delta = r[t] + g * (1 - term[t]) * bv[t] - v[t]
+            acc = delta + g * lam * (1 - end[t]) * (1 - term[t]) * acc * (t + 1 < r.shape[0])
+            expected[t] = acc
+        out = gae(*(jnp.asarray(x, jnp.float32) for x in (r, v, bv, term, end)), g, lam)
+        np.testing.assert_allclose(out.advantages, expected, rtol=1e-4, atol=1e-4)
+
+    def test_hand_computed(self):
+        # Two steps, one env, no episode end: lambda-return by hand.
+        r = jnp.array([[1.0], [2.0]])
+        v = jnp.array([[0.5], [0.25]])
+        bv = jnp.array([[0.25], [4.0]])
+        z = jnp.zeros((2, 1))
+        out = gae(r, v, bv, z, z, 0.5, 0.5)
+        g1 = 2.0 + 0.5 * 4.0  # 4.0
+        g0 = 1.0 + 0.5 * (0.5 * 0.25 + 0.5 * g1)  # 2.0625
+        np.testing.assert_allclose(out.returns[:, 0], [g0, g1], rtol=1e-6)
+        # Termination stops the bootstrap, truncation keeps it.
+        term = jnp.array([[0.0], [1.0]])
+        out = gae(r, v, bv, term, term, 0.5, 0.5)
+        np.testing.assert_allclose(out.returns[1, 0], 2.0, rtol=1e-6)
+        out = gae(r, v, bv, z, term, 0.5, 0.5)
+        np.testing.assert_allclose(out.returns[1, 0], 4.0, rtol=1e-6)
+
+    def test_normalize(self):
+        x = jnp.array([1.0, 2.0, 3.0, 6.0])
+        y = normalize(x)
+        np.testing.assert_allclose([y.mean(), y.std()], [0.0, 1.0], atol=1e-5)

@@ -1,0 +1,133 @@
+from dataclasses import replace
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl.testing import parameterized
+
+from o2v_jax.agents.base import Minibatch
+from o2v_jax.agents.o2v import make_o2v_agent, option_value
+from o2v_jax.config import HParams, TrainConfig
+
+OBS, ACT, K, D, B = 6, 3, 4, 8, 5
+
+
+def make(**kw):
+    cfg = replace(TrainConfig(env="point_goals", num_options=K, embed_dim=D, hidden=(16, 16), ff_dim=12), **kw)
+    agent = make_o2v_agent(cfg, OBS, ACT)
+    return agent, agent.init(jax.random.PRNGKey(0))
+
+
+def obs_batch(seed=1):
+    return jax.random.normal(jax.random.PRNGKey(seed), (B, OBS))
+
+
+class O2VTest(parameterized.TestCase):
+    def test_embeddings_are_one_named_param(self):
+        _, params = make()
+        emb = params["params"]["option_embeddings"]
+        chex.assert_shape(emb, (K, D))
+        # orthogonal init: rows orthonormal
+        np.testing.assert_allclose(emb @ emb.T, np.eye(K), atol=1e-5)
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_act_shapes_and_probabilities(self):
+        agent, params = make()
+        carry = agent.initial_carry(B)
+        act = self.variant(lambda p, o, c, k: agent.act(p, o, c, k))
+        action, ex = act(params, obs_batch(), carry, jax.random.PRNGKey(2))
+        chex.assert_shape(action, (B, ACT))
+        chex.assert_shape([ex["option"], ex["option_logp"], ex["action_logp"], ex["vbar"], ex["q_option"]], (B,))
+        assert ex["option"].dtype == jnp.int32
+        net = agent.network
+        for first in (True, False):
+            logits = net.apply(params, obs_batch(), jnp.arange(B) % K, jnp.full((B,), first), method=net.option_logits)
+            chex.assert_shape(logits, (B, K))
+            np.testing.assert_allclose(jax.nn.softmax(logits).sum(-1), 1.0, rtol=1e-6)
+
+    def test_jit_and_eager_agree(self):
+        agent, params = make()
+        carry = agent.initial_carry(B)
+        f = lambda p, o, c, k: agent.act(p, o, c, k)
+        eager = f(params, obs_batch(), carry, jax.random.PRNGKey(3))
+        jitted = jax.jit(f)(params, obs_batch(), carry, jax.random.PRNGKey(3))
+        chex.assert_trees_all_close(eager, jitted, rtol=1e-5, atol=1e-5)
+
+    def test_vbar_identity(self):
+        agent, params = make()
+        net = agent.network
+        obs, prev = obs_batch(), jnp.array([0, 1, 2, 3, 0])
+        first = jnp.zeros((B,), bool)
+        logits = net.apply(params, obs, prev, first, method=net.option_logits)
+        q = net.apply(params, obs, method=net.q_values)
+        p = np.asarray(jax.nn.softmax(logits))
+        loop = [sum(p[b, o] * float(q[b, o]) for o in range(K)) for b in range(B)]
+        np.testing.assert_allclose(option_value(logits, q), loop, rtol=1e-5)
+        # act's vbar is the same quantity for the carried o_{t-1}
+        _, ex = agent.act(params, obs, agent.initial_carry(B)._replace(prev_option=prev, is_first=first), jax.random.PRNGKey(0))
+        np.testing.assert_allclose(ex["vbar"], loop, rtol=1e-5)
+
+    def test_option_policy_depends_on_previous_option(self):
+        agent, params = make()
+        net = agent.network
+        obs = jnp.broadcast_to(obs_batch()[:1], (K, OBS))
+        not_first = jnp.zeros((K,), bool)
+        logits = net.apply(params, obs, jnp.arange(K), not_first, method=net.option_logits)
+        probs = jax.nn.softmax(logits)
+        # same state, different o_{t-1}: different distributions
+        for i in range(1, K):
+            assert float(jnp.abs(probs[0] - probs[i]).max()) > 1e-4
+        # the first-step head ignores o_{t-1}
+        first = net.apply(params, obs, jnp.arange(K), jnp.ones((K,), bool), method=net.option_logits)
+        np.testing.assert_allclose(first, jnp.broadcast_to(first[:1], first.shape), rtol=1e-6)
+        assert float(jnp.abs(first[0] - logits[0]).max()) > 1e-4
+
+    def test_decoder_depends_on_option(self):
+        agent, params = make()
+        net = agent.network
+        obs = jnp.broadcast_to(obs_batch()[:1], (K, OBS))
+        mean, std = net.apply(params, obs, jnp.arange(K), method=net.action_dist)
+        assert float(jnp.abs(mean[0] - mean[1]).max()) > 1e-5
+        assert bool(jnp.all(std > 0))
+
+    def _loss_grads(self, agent, params, group):
+        obs = obs_batch()
+        action, ex = agent.act(params, obs, agent.initial_carry(B), jax.random.PRNGKey(4))
+        rng = np.random.default_rng(0)
+        targets = {k: jnp.asarray(rng.normal(size=B), jnp.float32) for k in ("option_adv", "option_ret", "action_adv", "action_ret")}
+        ex = dict(ex, is_first=jnp.zeros((B,), bool))
+        batch = Minibatch(obs=obs, action=action, extras=ex, targets=targets)
+        hp = HParams().as_arrays()
+        return jax.grad(lambda p: agent.loss_terms(p, batch, hp, jax.random.PRNGKey(5))[0][group])(params)["params"]
+
+    def test_detached_embeddings_learn_only_through_the_option_policy(self):
+        agent, params = make(detach_embeddings=True)
+        g = self._loss_grads(agent, params, "action")
+        assert float(jnp.abs(g["option_embeddings"]).max()) == 0.0
+        assert float(jnp.abs(g["decoder_0"]["kernel"]).max()) > 0.0
+        g = self._loss_grads(agent, params, "option")
+        assert float(jnp.abs(g["option_embeddings"]).max()) > 0.0
+        agent, params = make(detach_embeddings=False)
+        g = self._loss_grads(agent, params, "action")
+        assert float(jnp.abs(g["option_embeddings"]).max()) > 0.0
+
+    def test_ratio_is_one_at_the_behaviour_params(self):
+        """Recomputing log-probs in the loss at the acting params gives KL 0 and no clipping."""
+        agent, params = make()
+        obs = obs_batch()
+        action, ex = agent.act(params, obs, agent.initial_carry(B), jax.random.PRNGKey(6))
+        targets = {k: jnp.ones((B,)) for k in ("option_adv", "option_ret", "action_adv", "action_ret")}
+        _, m = agent.loss_terms(params, Minibatch(obs, action, ex, targets), HParams().as_arrays(), jax.random.PRNGKey(0))
+        np.testing.assert_allclose([m["option_approx_kl"], m["action_approx_kl"]], 0.0, atol=1e-6)
+        np.testing.assert_allclose([m["option_clip_frac"], m["action_clip_frac"]], 0.0)
+
+    def test_rollout_metrics_duration(self):
+        agent, _ = make()
+        # one env, 6 steps: first step, then options 1,1,2,2,2 -> segments at t=0 and t=2
+        option = jnp.array([[1], [1], [2], [2], [2], [2]])
+        prev = jnp.array([[0], [1], [1], [2], [2], [2]])
+        first = jnp.array([[True], [False], [False], [False], [False], [False]])
+        m = agent.rollout_metrics({"option": option, "prev_option": prev, "is_first": first})
+        np.testing.assert_allclose(m["option_duration"], 3.0)
+        np.testing.assert_allclose([m[f"option_usage_{k}"] for k in range(K)], [0, 2 / 6, 4 / 6, 0], rtol=1e-6)
