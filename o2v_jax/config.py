@@ -8,6 +8,7 @@ import flax.struct
 import jax.numpy as jnp
 
 UPDATE_MODES = ("joint", "alternating")
+ACTIVATIONS = ("tanh", "relu", "swish")
 
 
 class HParams(flax.struct.PyTreeNode):
@@ -20,7 +21,7 @@ class HParams(flax.struct.PyTreeNode):
     option_entropy_coef: float = 0.01
     action_entropy_coef: float = 0.0
     value_coef: float = 0.5
-    max_grad_norm: float = 0.5
+    max_grad_norm: float = 0.5  # 0 disables clipping
     reward_scaling: float = 1.0
 
     def as_arrays(self) -> "HParams":
@@ -58,7 +59,11 @@ class TrainConfig:
     ff_dim: int = 50
     """Hidden width of the encoder's feed-forward block."""
     hidden: tuple[int, ...] = (64, 64)
-    """Hidden widths of the action decoder and the critic."""
+    """Hidden widths of the action decoder (ReLU, as the authors)."""
+    critic_hidden: tuple[int, ...] = (64, 64)
+    """Hidden widths of the critic Q_O[s, .]."""
+    critic_activation: str = "tanh"
+    """Critic activation: tanh, relu or swish."""
     first_option_hidden: int = 64
     """Hidden width of the first-step option head P(o_0 | s_0)."""
     dropout: float = 0.0
@@ -130,8 +135,12 @@ def validate(config: TrainConfig) -> None:
             raise ConfigError(f"{name} must be positive, got {getattr(config, name)}")
     if config.iterations_per_chunk < 0:
         raise ConfigError("iterations_per_chunk must be >= 0")
-    if any(h <= 0 for h in config.hidden) or not config.hidden:
-        raise ConfigError(f"hidden widths must be positive, got {config.hidden}")
+    for name in ("hidden", "critic_hidden"):
+        widths = getattr(config, name)
+        if not widths or any(h <= 0 for h in widths):
+            raise ConfigError(f"{name} widths must be positive, got {widths}")
+    if config.critic_activation not in ACTIVATIONS:
+        raise ConfigError(f"unknown critic_activation {config.critic_activation!r}; valid: {', '.join(ACTIVATIONS)}")
     if config.batch_size % config.num_minibatches:
         raise ConfigError(
             f"num_envs * unroll_length = {config.batch_size} is not divisible by "
@@ -146,14 +155,15 @@ def validate(config: TrainConfig) -> None:
     hp = config.hparams
     if not 0.0 < hp.discount <= 1.0 or not 0.0 <= hp.gae_lambda <= 1.0:
         raise ConfigError("discount must be in (0, 1] and gae_lambda in [0, 1]")
-    if hp.learning_rate <= 0 or hp.clip_eps <= 0 or hp.max_grad_norm <= 0:
-        raise ConfigError("learning_rate, clip_eps and max_grad_norm must be positive")
+    if hp.learning_rate <= 0 or hp.clip_eps <= 0 or hp.max_grad_norm < 0:
+        raise ConfigError("learning_rate and clip_eps must be positive, max_grad_norm >= 0 (0: no clipping)")
 
 
 def to_dict(config: TrainConfig) -> dict:
     out = dataclasses.asdict(config)
     out["hparams"] = {f.name: getattr(config.hparams, f.name) for f in dataclasses.fields(config.hparams)}
     out["hidden"] = list(config.hidden)
+    out["critic_hidden"] = list(config.critic_hidden)
     return out
 
 
@@ -161,5 +171,6 @@ def from_dict(data: dict) -> TrainConfig:
     data = dict(data)
     data["hparams"] = HParams(**data.get("hparams", {}))
     data["hidden"] = tuple(data.get("hidden", (64, 64)))
+    data["critic_hidden"] = tuple(data.get("critic_hidden", (64, 64)))
     known = {f.name for f in dataclasses.fields(TrainConfig)}
     return TrainConfig(**{k: v for k, v in data.items() if k in known})

@@ -58,8 +58,9 @@ def _flatten_time(tree):
 
 
 def clip_by_global_norm(grads, max_norm):
+    """Rescale to at most max_norm; max_norm 0 leaves the gradients as they are."""
     norm = optax.global_norm(grads)
-    scale = jnp.minimum(1.0, max_norm / (norm + 1e-6))
+    scale = jnp.where(max_norm > 0, jnp.minimum(1.0, max_norm / (norm + 1e-6)), 1.0)
     return jax.tree.map(lambda g: g * scale, grads), norm
 
 

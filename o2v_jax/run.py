@@ -43,7 +43,7 @@ def describe(config: TrainConfig) -> str:
         f"  steps={config.num_iterations * config.steps_per_iteration:,} seeds={config.num_seeds} "
         f"num_envs={config.num_envs} unroll={config.unroll_length} batch={config.batch_size} "
         f"minibatch={config.minibatch_size} epochs={config.num_epochs} update={config.update_mode}\n"
-        f"  options K={config.num_options} d={config.embed_dim} heads={config.num_heads} hidden={config.hidden} "
+        f"  options K={config.num_options} d={config.embed_dim} heads={config.num_heads} hidden={config.hidden} critic={config.critic_hidden}/{config.critic_activation} "
         f"detach_embeddings={config.detach_embeddings} dropout={config.dropout}\n"
         f"  lr={hp.learning_rate} clip={hp.clip_eps} discount={hp.discount} lambda={hp.gae_lambda} "
         f"reward_scaling={hp.reward_scaling} option_entropy={hp.option_entropy_coef} "

@@ -9,7 +9,7 @@ import sys
 import time
 from dataclasses import fields, replace
 
-from o2v_jax.config import UPDATE_MODES, ConfigError, HParams, TrainConfig, validate
+from o2v_jax.config import ACTIVATIONS, UPDATE_MODES, ConfigError, HParams, TrainConfig, validate
 
 # flag -> TrainConfig field (None: same name with dashes)
 _CONFIG_FLAGS = {
@@ -35,7 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--" + name.replace("_", "-"), type=typ, default=None)
     for flag in _HPARAM_FLAGS:
         p.add_argument("--" + flag.replace("_", "-"), type=float, default=None)
-    p.add_argument("--hidden", default=None, help="comma-separated hidden widths, e.g. 64,64")
+    p.add_argument("--hidden", default=None, help="decoder hidden widths, comma-separated, e.g. 64,64")
+    p.add_argument("--critic-hidden", default=None, help="critic hidden widths, comma-separated")
+    p.add_argument("--critic-activation", choices=ACTIVATIONS, default=None)
     p.add_argument("--update-mode", choices=UPDATE_MODES, default=None)
     p.add_argument("--no-detach-embeddings", action="store_true", help="let decoder/critic gradients reach the embeddings")
     p.add_argument("--no-bootstrap-truncation", action="store_true", help="treat time limits as terminal (authors)")
@@ -53,11 +55,16 @@ def config_from_args(args: argparse.Namespace, accelerator: bool) -> TrainConfig
     use_gpu = accelerator if args.preset == "auto" else args.preset == "gpu"
     config = replace(preset(args.env, use_gpu), algo=args.algo)
     changes = {name: getattr(args, name) for name in _CONFIG_FLAGS if getattr(args, name) is not None}
-    if args.hidden is not None:
-        try:
-            changes["hidden"] = tuple(int(h) for h in args.hidden.split(","))
-        except ValueError:
-            raise ConfigError(f"--hidden must be comma-separated integers, got {args.hidden!r}") from None
+    for name in ("hidden", "critic_hidden"):
+        text = getattr(args, name)
+        if text is not None:
+            try:
+                changes[name] = tuple(int(h) for h in text.split(","))
+            except ValueError:
+                flag = "--" + name.replace("_", "-")
+                raise ConfigError(f"{flag} must be comma-separated integers, got {text!r}") from None
+    if args.critic_activation is not None:
+        changes["critic_activation"] = args.critic_activation
     if args.update_mode is not None:
         changes["update_mode"] = args.update_mode
     if args.no_detach_embeddings:

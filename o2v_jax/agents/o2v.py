@@ -29,6 +29,8 @@ class O2VNetwork(nn.Module):
     num_heads: int = 1
     ff_dim: int = 50
     hidden: tuple[int, ...] = (64, 64)
+    critic_hidden: tuple[int, ...] = (64, 64)
+    critic_activation: str = "tanh"
     first_option_hidden: int = 64
     dropout: float = 0.0
     detach_embeddings: bool = True
@@ -54,7 +56,7 @@ class O2VNetwork(nn.Module):
         self.decoder = [nn.Dense(h, name=f"decoder_{i}") for i, h in enumerate(self.hidden)]
         self.mean_head = nn.Dense(self.action_size, name="mean_head")
         self.std_head = nn.Dense(self.action_size, name="std_head")
-        self.critic = [nn.Dense(h, name=f"critic_{i}") for i, h in enumerate(self.hidden)]
+        self.critic = [nn.Dense(h, name=f"critic_{i}") for i, h in enumerate(self.critic_hidden)]
         self.q_head = nn.Dense(k, name="q_head")
 
     def _embed(self, option: jax.Array, detach: bool) -> jax.Array:
@@ -83,9 +85,10 @@ class O2VNetwork(nn.Module):
 
     def q_values(self, obs):
         """Q_O[s, .] [B, K]."""
+        act = {"tanh": nn.tanh, "relu": nn.relu, "swish": nn.swish}[self.critic_activation]
         x = obs
         for layer in self.critic:
-            x = nn.tanh(layer(x))
+            x = act(layer(x))
         return self.q_head(x)
 
     def __call__(self, obs, prev_option, is_first, option):
@@ -223,6 +226,8 @@ def make_o2v_agent(config: TrainConfig, obs_size: int, action_size: int) -> O2VA
         num_heads=config.num_heads,
         ff_dim=config.ff_dim,
         hidden=tuple(config.hidden),
+        critic_hidden=tuple(config.critic_hidden),
+        critic_activation=config.critic_activation,
         first_option_hidden=config.first_option_hidden,
         dropout=config.dropout,
         detach_embeddings=config.detach_embeddings,
