@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # Ant at Brax scale (GPU preset, 4096 envs): which change closes the gap to Brax PPO?
 # Usage on a GPU: bash experiments/ant_ablation.sh OUT_DIR STEPS VARIANT...
-# Variants: base | noclip | bigcritic | k1 ; each writes OUT_DIR/VARIANT/{metrics.jsonl,summary.json}.
+# Variants (relative to the GPU preset): clip (first preset: grad clip 0.5, 64x64 tanh critic) |
+# noclip (64x64 tanh critic) | bigcritic (the preset itself) | k1 (one option); each writes OUT_DIR/VARIANT/{metrics.jsonl,summary.json}.
 set -u
 out=$1; steps=$2; shift 2
 declare -A flags=(
-  [base]=""
-  [noclip]="--max-grad-norm 0"
-  [bigcritic]="--max-grad-norm 0 --critic-hidden 256,256,256,256,256 --critic-activation swish"
-  [k1]="--max-grad-norm 0 --critic-hidden 256,256,256,256,256 --critic-activation swish --num-options 1"
+  [clip]="--max-grad-norm 0.5 --critic-hidden 64,64 --critic-activation tanh"
+  [noclip]="--critic-hidden 64,64 --critic-activation tanh"
+  [bigcritic]=""
+  [k1]="--num-options 1"
 )
 for v in "$@"; do
   python3 -m o2v_jax.train --env ant --total-steps "$steps" --iterations-per-chunk 6 --no-progress \

@@ -113,6 +113,11 @@ class TrainConfig:
     def num_chunks(self) -> int:
         return -(-self.num_iterations // self.chunk_iterations)
 
+    @property
+    def steps_total(self) -> int:
+        """Steps a run really takes per seed: total_steps rounded up to whole chunks."""
+        return self.num_chunks * self.chunk_iterations * self.steps_per_iteration
+
 
 class ConfigError(ValueError):
     """A configuration that cannot run; raised before anything is compiled."""

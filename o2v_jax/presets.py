@@ -19,10 +19,13 @@ def cpu_base(env: str) -> TrainConfig:
 
 def gpu_base(env: str) -> TrainConfig:
     # Brax's ant settings: 4096 envs x 80 steps (Brax: 32 minibatches of 2048 x unroll 5),
-    # 4 epochs, clip 0.3, discount 0.97, reward scaling 10, entropy 1e-2.
+    # 4 epochs, clip 0.3, discount 0.97, reward scaling 10, entropy 1e-2, no gradient clipping,
+    # Brax's value network (5 x 256 swish). With clipping at 0.5 the critic's gradient (norm
+    # ~300 at this reward scale) left the policies almost no step (return 307 at 62M on ant).
     return TrainConfig(
         env=env, total_steps=50_000_000, num_envs=4096, unroll_length=80, num_epochs=4, num_minibatches=32,
-        hparams=HParams(discount=0.97, gae_lambda=0.95, clip_eps=0.3, learning_rate=3e-4,
+        critic_hidden=(256,) * 5, critic_activation="swish",
+        hparams=HParams(discount=0.97, gae_lambda=0.95, clip_eps=0.3, learning_rate=3e-4, max_grad_norm=0.0,
                         reward_scaling=10.0, action_entropy_coef=1e-2, option_entropy_coef=1e-2),
     )
 

@@ -40,7 +40,7 @@ def describe(config: TrainConfig) -> str:
     return (
         f"o2v_jax: algo={config.algo} env={config.env} device={jax.devices()[0].device_kind} "
         f"({jax.default_backend()})\n"
-        f"  steps={config.num_iterations * config.steps_per_iteration:,} seeds={config.num_seeds} "
+        f"  steps={config.steps_total:,} seeds={config.num_seeds} "
         f"num_envs={config.num_envs} unroll={config.unroll_length} batch={config.batch_size} "
         f"minibatch={config.minibatch_size} epochs={config.num_epochs} update={config.update_mode}\n"
         f"  options K={config.num_options} d={config.embed_dim} heads={config.num_heads} hidden={config.hidden} critic={config.critic_hidden}/{config.critic_activation} "
