@@ -200,7 +200,10 @@ class Trainer:
         self.trace_counts["train_chunk"] += 1
         n = num_iterations or self.config.chunk_iterations
         state, metrics = jax.lax.scan(self.iteration, state, None, length=n)
-        return state, summarize(metrics)
+        metrics = summarize(metrics)
+        finite = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(state.params)]
+        metrics["params_finite"] = jnp.all(jnp.stack(finite)).astype(jnp.float32)
+        return state, metrics
 
     def train(self, key: jax.Array, hparams: HParams | None = None):
         """A whole run from a key: init, then every iteration. Returns (state, per-chunk metrics)."""

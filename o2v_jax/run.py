@@ -1,9 +1,14 @@
-"""Host side of a run: output directory, compile, the chunk loop, logging, progress, params."""
+"""Host side of a run: output directory, compile, the chunk loop, logging (metrics.jsonl,
+TensorBoard, optional W&B), progress, checkpoints, resume, signals and the non-finite guard."""
 
+import contextlib
 import json
+import math
 import os
+import signal
 import sys
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import jax
@@ -11,7 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from o2v_jax.config import TrainConfig, to_dict, validate
+from o2v_jax import checkpoint
+from o2v_jax.config import ConfigError, TrainConfig, to_dict, validate
+
+# Metrics that are NaN by design when no episode finished inside a chunk.
+MAY_BE_NAN = ("episode_return", "episode_length")
 
 
 def seed_keys(config: TrainConfig) -> jax.Array:
@@ -52,25 +61,172 @@ def describe(config: TrainConfig) -> str:
     )
 
 
-def train(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = True, quiet: bool = False) -> dict:
-    """Run `config` to completion, writing config.json, metrics.jsonl and params.msgpack."""
+@dataclass(frozen=True)
+class RunOptions:
+    """How the host runs a config; none of it changes the maths."""
+
+    progress: bool = True
+    """A tqdm bar (else one line per log point)."""
+    quiet: bool = False
+    """Print nothing."""
+    checkpoint_every: int = 0
+    """Env steps per seed between checkpoints, rounded up to whole chunks; 0: about 10 per run."""
+    keep_checkpoints: int = 3
+    """How many of the latest checkpoints to keep."""
+    resume: bool = False
+    """Continue from the latest checkpoint in the output directory."""
+    tensorboard: bool = True
+    """Write TensorBoard event files beside metrics.jsonl."""
+    wandb_project: str | None = None
+    """Also log to this Weights & Biases project (needs `pip install wandb`)."""
+
+
+class NonFiniteError(RuntimeError):
+    """A loss, gradient or parameter went NaN/inf; the state of that chunk was not saved."""
+
+
+class RunInterrupted(RuntimeError):
+    """SIGINT/SIGTERM: the chunk in flight finished and a checkpoint was written."""
+
+    def __init__(self, signum: int, step: int, out_dir: Path):
+        self.signum, self.step, self.out_dir = signum, step, out_dir
+        name = signal.Signals(signum).name
+        super().__init__(f"{name} at step {step:,}: checkpoint written; resume with: "
+                         f"python -m o2v_jax.train --resume {out_dir}")
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
+class _StopFlag:
+    """First SIGINT/SIGTERM asks the loop to stop after the chunk in flight; a second SIGINT
+    stops at once."""
+
+    def __init__(self):
+        self.signum = None
+
+    def handler(self, signum, frame):
+        if self.signum is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def _catch_stop_signals():
+    flag = _StopFlag()
+    if threading_is_main():
+        old = {s: signal.signal(s, flag.handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    else:
+        old = {}
+    try:
+        yield flag
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def threading_is_main() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def check_finite(metrics: dict, step: int) -> None:
+    """Raise NonFiniteError naming the first non-finite metric (and seed) of a chunk."""
+    for name, value in metrics.items():
+        if name in MAY_BE_NAN:
+            continue
+        value = np.asarray(value).reshape(-1)
+        bad = np.flatnonzero(~np.isfinite(value) | ((name == "params_finite") & (value < 1)))
+        if bad.size:
+            what = "parameters" if name == "params_finite" else name
+            raise NonFiniteError(f"non-finite {what} at step {step:,} (seed {int(bad[0])})")
+
+
+class _Loggers:
+    """metrics.jsonl (always), TensorBoard and W&B (when asked)."""
+
+    def __init__(self, out: Path, config: TrainConfig, options: RunOptions, keep_until_step: int | None):
+        path = out / "metrics.jsonl"
+        if keep_until_step is not None and path.exists():
+            # Records past the checkpoint belong to chunks the resumed run does again.
+            kept = [line for line in path.read_text().splitlines()
+                    if line.strip() and json.loads(line)["step"] <= keep_until_step]
+            path.write_text("".join(line + "\n" for line in kept))
+        self.jsonl = open(path, "a" if keep_until_step is not None else "w")
+        self.tb = None
+        if options.tensorboard:
+            from tensorboardX import SummaryWriter
+
+            self.tb = SummaryWriter(logdir=str(out), flush_secs=30)
+        self.wandb = None
+        if options.wandb_project:
+            import wandb
+
+            self.wandb = wandb.init(project=options.wandb_project, name=out.name, dir=str(out),
+                                    config=to_dict(config), resume="allow")
+
+    def write(self, record: dict) -> None:
+        self.jsonl.write(json.dumps(record) + "\n")
+        self.jsonl.flush()
+        scalars = {k: v for k, v in record.items() if isinstance(v, (int, float)) and k != "step"}
+        if self.tb is not None:
+            for name, value in scalars.items():
+                self.tb.add_scalar(name, value, record["step"])
+            self.tb.flush()
+        if self.wandb is not None:
+            self.wandb.log(scalars, step=record["step"])
+
+    def close(self) -> None:
+        self.jsonl.close()
+        if self.tb is not None:
+            self.tb.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+def check_options(options: RunOptions) -> None:
+    if options.checkpoint_every < 0 or options.keep_checkpoints < 1:
+        raise ConfigError("checkpoint_every must be >= 0 and keep_checkpoints >= 1")
+    if options.wandb_project:
+        try:
+            import wandb  # noqa: F401
+        except ImportError:
+            raise ConfigError("--wandb needs the wandb package: pip install wandb") from None
+
+
+def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions = RunOptions()) -> dict:
+    """Run `config` to completion (or from the last checkpoint, with options.resume)."""
     from o2v_jax.engine import make_train
 
     validate(config)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(to_dict(config), indent=2))
-    say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
-    say(describe(config))
-
+    check_options(options)
+    out = Path(out_dir).absolute()
+    say = (lambda *a: None) if options.quiet else (lambda *a: print(*a, flush=True))
     trainer = make_train(config)
+    keys = seed_keys(config)
+
+    host = {"step": 0, "chunk": 0, "wall_time_s": 0.0}
     t_start = time.perf_counter()
-    init = jax.jit(jax.vmap(trainer.init))
-    state = init(seed_keys(config))
-    jax.block_until_ready(state)
+    if options.resume:
+        abstract = jax.eval_shape(jax.vmap(trainer.init), keys)
+        state, host = checkpoint.restore(out, abstract)  # a CheckpointError before any compile
+        say(describe(config))
+        say(f"  resumed from step {host['step']:,} (chunk {host['chunk']})")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        if checkpoint.available_steps(out):
+            raise ConfigError(f"{str(out)!r} already holds checkpoints: pass --resume {out} or another --out")
+        # The chunk size is written resolved, so a resume with more total_steps keeps it.
+        resolved = replace(config, iterations_per_chunk=config.chunk_iterations)
+        (out / "config.json").write_text(json.dumps(to_dict(resolved), indent=2))
+        say(describe(config))
+        state = jax.jit(jax.vmap(trainer.init))(keys)
+        jax.block_until_ready(state)
     t_init = time.perf_counter() - t_start
-    # Ahead-of-time compile: the compile is timed apart, and a state whose types drifted would
-    # be refused rather than silently traced again.
+    # Ahead-of-time compile: timed apart, and a state whose types drifted is refused rather
+    # than silently traced again.
     t0 = time.perf_counter()
     donate = () if jax.default_backend() == "cpu" else (0,)  # CPU cannot donate buffers
     chunk = jax.jit(jax.vmap(trainer.train_chunk), donate_argnums=donate).lower(state).compile()
@@ -79,42 +235,70 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = True
 
     steps_per_chunk = config.chunk_iterations * config.steps_per_iteration
     total = config.num_chunks * steps_per_chunk
+    if options.checkpoint_every > 0:
+        checkpoint_chunks = math.ceil(options.checkpoint_every / steps_per_chunk)
+    else:
+        checkpoint_chunks = max(1, config.num_chunks // 10)
+    manager = checkpoint.make_manager(out, options.keep_checkpoints)
+    loggers = _Loggers(out, config, options, keep_until_step=host["step"] if options.resume else None)
     bar = None
-    if progress:
+    if options.progress and not options.quiet:
         from tqdm import tqdm
 
-        bar = tqdm(total=total, unit="step", unit_scale=True, dynamic_ncols=True, file=sys.stderr)
+        bar = tqdm(total=total, initial=host["step"], unit="step", unit_scale=True, dynamic_ncols=True,
+                   file=sys.stderr)
+    wall_before = host["wall_time_s"]
+    if host["chunk"] >= config.num_chunks:
+        say(f"  the run is already complete at step {host['step']:,}; pass a larger --total-steps to train on")
     t_train = time.perf_counter()
+    first_chunk = host["chunk"]
     last_record = None
-    with open(out / "metrics.jsonl", "w") as log:
-        for c in range(config.num_chunks):
-            t_chunk = time.perf_counter()
-            state, metrics = chunk(state)
-            metrics = jax.device_get(metrics)
-            now = time.perf_counter()
-            sps = steps_per_chunk * config.num_seeds / (now - t_chunk)
-            last_record = log_record(config, (c + 1) * steps_per_chunk, now - t_start, sps, metrics)
-            log.write(json.dumps(last_record) + "\n")
-            log.flush()
-            if bar is not None:
-                ret = last_record["episode_return"]
-                bar.set_postfix(sps=f"{sps:,.0f}", ret="n/a" if ret is None else f"{ret:.1f}", refresh=False)
-                bar.update(steps_per_chunk)
-            elif not quiet:
-                say(f"  step {last_record['step']:>12,}  sps {sps:>10,.0f}  return {last_record['episode_return']}")
-    if bar is not None:
-        bar.close()
-    t_total = time.perf_counter() - t_start
+    try:
+        with _catch_stop_signals() as stop:
+            for c in range(first_chunk, config.num_chunks):
+                t_chunk = time.perf_counter()
+                state, metrics = chunk(state)
+                metrics = jax.device_get(metrics)
+                now = time.perf_counter()
+                step = (c + 1) * steps_per_chunk
+                sps = steps_per_chunk * config.num_seeds / (now - t_chunk)
+                wall = wall_before + now - t_start
+                last_record = log_record(config, step, wall, sps, metrics)
+                loggers.write(last_record)
+                check_finite(metrics, step)
+                host = {"step": step, "chunk": c + 1, "wall_time_s": round(wall, 3)}
+                last = c + 1 == config.num_chunks
+                if last or stop.signum is not None or (c + 1) % checkpoint_chunks == 0:
+                    checkpoint.save(manager, step, state, host)
+                if bar is not None:
+                    ret = last_record["episode_return"]
+                    bar.set_postfix(sps=f"{sps:,.0f}", ret="n/a" if ret is None else f"{ret:.1f}", refresh=False)
+                    bar.update(steps_per_chunk)
+                elif not options.quiet:
+                    say(f"  step {step:>12,}  sps {sps:>10,.0f}  return {last_record['episode_return']}")
+                if stop.signum is not None and not last:
+                    raise RunInterrupted(stop.signum, step, out)
+    except NonFiniteError as err:
+        saved = checkpoint.available_steps(out)
+        where = f"last good checkpoint: step {saved[-1]:,} in {out}" if saved else "no checkpoint was written"
+        raise NonFiniteError(f"{err}; {where}") from None
+    finally:
+        if bar is not None:
+            bar.close()
+        loggers.close()
+        manager.close()
     train_time = time.perf_counter() - t_train
+    chunks_run = config.num_chunks - first_chunk
     policy = {"params": state.params, "obs_stats": state.obs_stats}
     (out / "params.msgpack").write_bytes(serialization.to_bytes(jax.device_get(policy)))
     summary = {
         "env": config.env, "algo": config.algo, "device": jax.devices()[0].device_kind,
-        "steps": total, "num_seeds": config.num_seeds, "wall_time_s": round(t_total, 2),
+        "steps": total, "num_seeds": config.num_seeds, "resumed_from_step": first_chunk * steps_per_chunk,
+        "wall_time_s": round(wall_before + time.perf_counter() - t_start, 2),
         "init_s": round(t_init, 2), "compile_s": round(t_compile, 2), "train_s": round(train_time, 2),
-        "sps_train": round(total * config.num_seeds / train_time, 1),
-        "final_episode_return": last_record["episode_return"],
-        "final_episode_return_per_seed": last_record["episode_return_per_seed"],
+        "sps_train": round(chunks_run * steps_per_chunk * config.num_seeds / max(train_time, 1e-9), 1),
+        "final_episode_return": None if last_record is None else last_record["episode_return"],
+        "final_episode_return_per_seed": None if last_record is None else last_record["episode_return_per_seed"],
         "jax_version": jax.__version__,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -5,6 +5,7 @@ Brax scale on a GPU); every flag given overrides its preset value.
 """
 
 import argparse
+import os
 import sys
 import time
 from dataclasses import fields, replace
@@ -26,8 +27,8 @@ _HPARAM_FLAGS = {
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m o2v_jax.train", description=__doc__.splitlines()[0])
-    p.add_argument("--env", default="ant", help="environment name (default: ant)")
-    p.add_argument("--algo", default="o2v", help="algorithm (default: o2v)")
+    p.add_argument("--env", default=None, help="environment name (default: ant)")
+    p.add_argument("--algo", default=None, help="algorithm (default: o2v)")
     p.add_argument("--preset", choices=("auto", "cpu", "gpu"), default="auto",
                    help="default settings family; auto picks by the JAX backend")
     p.add_argument("--out", default=None, help="run directory (default: runs/ENV-ALGO-TIME)")
@@ -43,18 +44,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-bootstrap-truncation", action="store_true", help="treat time limits as terminal (authors)")
     p.add_argument("--no-normalize-observations", action="store_true")
     p.add_argument("--no-progress", action="store_true", help="plain log lines instead of a progress bar")
+    g = p.add_argument_group("checkpoints and logging")
+    g.add_argument("--resume", metavar="RUN_DIR", default=None,
+                   help="continue RUN_DIR from its latest checkpoint (only --total-steps may change)")
+    g.add_argument("--checkpoint-every", type=int, default=0, metavar="STEPS",
+                   help="env steps per seed between checkpoints, rounded up to whole chunks (0: ~10 per run)")
+    g.add_argument("--keep-checkpoints", type=int, default=3, metavar="N", help="checkpoints kept (default 3)")
+    g.add_argument("--no-tensorboard", action="store_true", help="no TensorBoard event files")
+    g.add_argument("--wandb", metavar="PROJECT", default=None, help="also log to this Weights & Biases project")
     return p
 
 
-def config_from_args(args: argparse.Namespace, accelerator: bool) -> TrainConfig:
-    from o2v_jax.envs import ENV_NAMES
-    from o2v_jax.presets import preset
-
-    if args.env not in ENV_NAMES:  # before the preset lookup, so the message lists the choices
-        raise ConfigError(f"unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}")
-    use_gpu = accelerator if args.preset == "auto" else args.preset == "gpu"
-    config = replace(preset(args.env, use_gpu), algo=args.algo)
+def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
+    """(TrainConfig fields, HParams fields) that the command line sets explicitly."""
     changes = {name: getattr(args, name) for name in _CONFIG_FLAGS if getattr(args, name) is not None}
+    for name in ("env", "algo"):
+        if getattr(args, name) is not None:
+            changes[name] = getattr(args, name)
     for name in ("hidden", "critic_hidden"):
         text = getattr(args, name)
         if text is not None:
@@ -74,7 +80,49 @@ def config_from_args(args: argparse.Namespace, accelerator: bool) -> TrainConfig
     if args.no_normalize_observations:
         changes["normalize_observations"] = False
     hp = {field: getattr(args, flag) for flag, field in _HPARAM_FLAGS.items() if getattr(args, flag) is not None}
+    return changes, hp
+
+
+def config_from_args(args: argparse.Namespace, accelerator: bool) -> TrainConfig:
+    from o2v_jax.envs import ENV_NAMES
+    from o2v_jax.presets import preset
+
+    env = args.env or "ant"
+    if env not in ENV_NAMES:  # before the preset lookup, so the message lists the choices
+        raise ConfigError(f"unknown env {env!r}; valid: {', '.join(ENV_NAMES)}")
+    use_gpu = accelerator if args.preset == "auto" else args.preset == "gpu"
+    config = replace(preset(env, use_gpu), algo=args.algo or "o2v")
+    changes, hp = _changes_from_args(args)
     config = replace(config, **changes, hparams=replace(config.hparams, **hp))
+    validate(config)
+    return config
+
+
+# What a resumed run may change: how long it trains.
+RESUMABLE_CHANGES = ("total_steps",)
+
+
+def resume_config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The checkpointed run's config with the allowed changes; contradictions are errors."""
+    from o2v_jax import checkpoint
+
+    run_dir = args.resume
+    if args.out is not None and os.path.abspath(args.out) != os.path.abspath(run_dir):
+        raise ConfigError("--out and --resume name different directories; a resumed run writes where it began")
+    config = checkpoint.load_config(run_dir)
+    if not checkpoint.available_steps(run_dir):
+        raise checkpoint.CheckpointError(f"no checkpoint in {str(checkpoint.checkpoint_dir(run_dir))!r}")
+    changes, hp = _changes_from_args(args)
+    for name, value in list(changes.items()) + [("hparams." + k, v) for k, v in hp.items()]:
+        if name in RESUMABLE_CHANGES:
+            continue
+        old = getattr(config.hparams, name[8:]) if name.startswith("hparams.") else getattr(config, name)
+        if old != value:
+            short = name.split(".")[-1]
+            flag = "--" + {v: k for k, v in _HPARAM_FLAGS.items()}.get(short, short).replace("_", "-")
+            raise ConfigError(f"{flag} {value} contradicts the checkpoint ({name}={old}); a resumed run may "
+                              f"change only --total-steps")
+    config = replace(config, **{k: v for k, v in changes.items() if k in RESUMABLE_CHANGES})
     validate(config)
     return config
 
@@ -83,16 +131,26 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     import jax
 
+    from o2v_jax.run import NonFiniteError, RunInterrupted, RunOptions, check_options, train
+
     accelerator = jax.default_backend() != "cpu"
+    options = RunOptions(progress=not args.no_progress, checkpoint_every=args.checkpoint_every,
+                         keep_checkpoints=args.keep_checkpoints, resume=args.resume is not None,
+                         tensorboard=not args.no_tensorboard, wandb_project=args.wandb)
     try:
-        config = config_from_args(args, accelerator)
-    except ConfigError as err:
+        config = resume_config_from_args(args) if args.resume else config_from_args(args, accelerator)
+        check_options(options)
+        out = args.resume or args.out or f"runs/{config.env}-{config.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
+        train(config, out, options)
+    except ConfigError as err:  # bad input, caught before any compile
         print(f"error: {err}", file=sys.stderr)
         return 2
-    out = args.out or f"runs/{config.env}-{config.algo}-{time.strftime('%Y%m%d-%H%M%S')}"
-    from o2v_jax.run import train
-
-    train(config, out, progress=not args.no_progress)
+    except NonFiniteError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 3
+    except RunInterrupted as err:
+        print(str(err), file=sys.stderr)
+        return err.exit_code
     return 0
 
 

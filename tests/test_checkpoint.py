@@ -1,0 +1,211 @@
+"""Checkpoints, exact resume, signals, the non-finite guard and bad run directories."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from o2v_jax import checkpoint
+from o2v_jax.config import TrainConfig
+from o2v_jax.engine import Trainer, make_train
+from o2v_jax.run import NonFiniteError, RunOptions, seed_keys, train
+
+TINY = TrainConfig(env="point_goals", total_steps=2048, num_envs=8, unroll_length=16, num_minibatches=2,
+                   episode_length=50, iterations_per_chunk=2, num_seeds=2)
+QUIET = RunOptions(progress=False, quiet=True, tensorboard=False, checkpoint_every=1)
+CPU_ENV = {**os.environ, "JAX_PLATFORMS": "cpu"}
+
+
+def run_cli(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "o2v_jax.train", *args], capture_output=True, text=True,
+                          timeout=timeout, env=CPU_ENV)
+
+
+def metrics_without_timing(run_dir):
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if k not in ("wall_time_s", "sps")} for r in records]
+
+
+def test_stopped_and_resumed_run_is_bitwise_identical_to_an_unstopped_one(tmp_path):
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    train(TINY, whole, QUIET)
+    train(replace(TINY, total_steps=1024), parts, QUIET)  # stops after chunk 2 of 4
+    assert checkpoint.available_steps(parts)[-1] == 1024
+    summary = train(TINY, parts, replace(QUIET, resume=True))
+    assert summary["resumed_from_step"] == 1024 and summary["steps"] == 2048
+    assert metrics_without_timing(parts) == metrics_without_timing(whole)
+    assert (parts / "params.msgpack").read_bytes() == (whole / "params.msgpack").read_bytes()
+    assert checkpoint.available_steps(parts) == [1536, 1792, 2048]  # keep_checkpoints=3: the newest three
+
+
+def test_checkpoint_holds_the_whole_state_and_restores_it_exactly(tmp_path):
+    trainer = make_train(TINY)
+    keys = seed_keys(TINY)
+    state = jax.jit(jax.vmap(trainer.init))(keys)
+    state, _ = jax.jit(jax.vmap(trainer.train_chunk))(state)
+    manager = checkpoint.make_manager(tmp_path, keep=2)
+    checkpoint.save(manager, 256, state, {"step": 256, "chunk": 1, "wall_time_s": 0.5})
+    manager.close()
+    restored, host = checkpoint.restore(tmp_path, jax.eval_shape(jax.vmap(trainer.init), keys))
+    assert host == {"step": 256, "chunk": 1, "wall_time_s": 0.5}
+    assert "option_embeddings" in str(jax.tree_util.tree_flatten_with_path(restored.params)[0])
+    same = jax.tree.map(lambda a, b: np.array_equal(np.asarray(a), np.asarray(b)), state, restored)
+    assert all(jax.tree.leaves(same))
+    assert int(restored.iteration[0]) == 2  # counters and RNG keys come back too
+    np.testing.assert_array_equal(restored.key, state.key)
+
+
+def test_ant_state_with_empty_arrays_round_trips(tmp_path):
+    """MJX states hold zero-size arrays (an ant has no actuator activations), which Orbax
+    refuses; they are rebuilt from the abstract state. Tracing only: nothing is compiled."""
+    config = TrainConfig(env="ant", num_envs=2, unroll_length=4, num_minibatches=2, total_steps=64)
+    trainer = make_train(config)
+    abstract = jax.eval_shape(jax.vmap(trainer.init), seed_keys(config))
+    rng = np.random.default_rng(0)
+    state = jax.tree.map(lambda a: rng.integers(0, 7, a.shape).astype(a.dtype), abstract)
+    assert any(leaf.size == 0 for leaf in jax.tree.leaves(state))
+    manager = checkpoint.make_manager(tmp_path, keep=1)
+    checkpoint.save(manager, 8, state, {"step": 8, "chunk": 1, "wall_time_s": 0.0})
+    manager.close()
+    restored, _ = checkpoint.restore(tmp_path, abstract)
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
+        assert a.shape == b.shape and a.dtype == b.dtype
+        np.testing.assert_array_equal(a, np.asarray(b))
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("finished") / "run"
+    train(replace(TINY, total_steps=1024), out, replace(QUIET, tensorboard=True))
+    return out
+
+
+def test_checkpoint_of_another_configuration_is_refused(finished_run):
+    other = make_train(replace(TINY, num_options=8))
+    abstract = jax.eval_shape(jax.vmap(other.init), seed_keys(TINY))
+    with pytest.raises(checkpoint.CheckpointError, match=r"checkpoint leaf .*first_head.* is float32\[2, 4\], this configuration builds"):
+        checkpoint.restore(finished_run, abstract)
+
+
+def test_corrupt_latest_checkpoint_is_a_clear_error_naming_earlier_ones(tmp_path, finished_run):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(finished_run, run)
+    steps = checkpoint.available_steps(run)
+    latest = checkpoint.checkpoint_dir(run) / str(steps[-1]) / "state"
+    for path in latest.rglob("*"):
+        if path.is_file():
+            path.write_bytes(b"garbage")
+    proc = run_cli("--resume", str(run), "--total-steps", "2048")
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr and proc.stderr.strip().count("\n") == 0
+    assert f"checkpoint at step {steps[-1]}" in proc.stderr and "unreadable" in proc.stderr
+    assert str(steps[:-1]) in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--num-options", "8"], "--num-options 8 contradicts the checkpoint (num_options=4)"),
+        (["--env", "ant"], "--env ant contradicts the checkpoint"),
+        (["--hidden", "32,32"], "--hidden (32, 32) contradicts the checkpoint"),
+        (["--lr", "0.1"], "--lr 0.1 contradicts the checkpoint"),
+    ],
+)
+def test_resume_with_contradicting_settings_fails_fast(finished_run, args, message):
+    proc = run_cli("--resume", str(finished_run), *args)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert message in proc.stderr, proc.stderr
+
+
+def test_resume_of_missing_or_non_run_directory_fails_fast(tmp_path):
+    proc = run_cli("--resume", str(tmp_path / "nope"))
+    assert proc.returncode == 2 and "does not exist" in proc.stderr and "Traceback" not in proc.stderr
+    proc = run_cli("--resume", str(tmp_path))
+    assert proc.returncode == 2 and "config.json" in proc.stderr and "missing" in proc.stderr
+
+
+def test_fresh_run_into_a_directory_with_checkpoints_is_refused(finished_run):
+    from o2v_jax.config import ConfigError
+
+    with pytest.raises(ConfigError, match="already holds checkpoints: pass --resume"):
+        train(TINY, finished_run, QUIET)
+
+
+def test_sigint_finishes_the_chunk_writes_a_checkpoint_and_the_run_resumes(tmp_path):
+    out = tmp_path / "run"
+    args = ["--env", "point_goals", "--total-steps", "400000", "--num-envs", "8", "--unroll-length", "16",
+            "--num-minibatches", "2", "--iterations-per-chunk", "2", "--checkpoint-every", "10000000",
+            "--no-progress", "--no-tensorboard", "--out", str(out)]
+    proc = subprocess.Popen([sys.executable, "-m", "o2v_jax.train", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=CPU_ENV)
+    metrics = out / "metrics.jsonl"
+    deadline = time.time() + 240
+    while time.time() < deadline and not (metrics.exists() and metrics.read_text().count("\n") >= 2):
+        time.sleep(0.2)
+    assert checkpoint.available_steps(out) == []  # the schedule alone would write only at the end
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    assert "SIGINT at step" in stderr and f"--resume {out}" in stderr and "Traceback" not in stderr
+    steps = checkpoint.available_steps(out)
+    assert len(steps) == 1
+    lines = metrics.read_text().splitlines()
+    assert json.loads(lines[-1])["step"] == steps[0]  # the checkpoint is of the last logged chunk
+    proc = run_cli("--resume", str(out), "--total-steps", str(steps[0] + 512), "--no-progress", "--no-tensorboard")
+    assert proc.returncode == 0, proc.stderr
+    assert f"resumed from step {steps[0]:,}" in proc.stdout
+    records = metrics_without_timing(out)
+    assert [r["step"] for r in records] == list(range(256, steps[0] + 512 + 1, 256))
+
+
+def test_non_finite_parameters_stop_the_run_and_keep_the_last_good_checkpoint(tmp_path, monkeypatch):
+    honest = Trainer.iteration
+
+    def poisoned(self, state, _=None):
+        new, metrics = honest(self, state, _)
+        broken = new.iteration > 5  # iteration 6 is in chunk 3
+        return new.replace(params=jax.tree.map(lambda p: jnp.where(broken, jnp.nan, p), new.params)), metrics
+
+    monkeypatch.setattr(Trainer, "iteration", poisoned)
+    out = tmp_path / "run"
+    with pytest.raises(NonFiniteError, match=r"non-finite .* at step 768 .*last good checkpoint: step 512"):
+        train(TINY, out, QUIET)
+    assert checkpoint.available_steps(out) == [256, 512]
+    abstract = jax.eval_shape(jax.vmap(make_train(TINY).init), seed_keys(TINY))
+    state, host = checkpoint.restore(out, abstract)
+    assert host["step"] == 512 and all(bool(jnp.all(jnp.isfinite(p))) for p in jax.tree.leaves(state.params))
+
+
+def test_non_finite_loss_from_the_command_line_exits_3_with_one_line(tmp_path):
+    proc = run_cli("--env", "point_goals", "--total-steps", "1024", "--num-envs", "8", "--unroll-length", "16",
+                   "--num-minibatches", "2", "--iterations-per-chunk", "2", "--reward-scaling", "1e30",
+                   "--no-progress", "--no-tensorboard", "--out", str(tmp_path / "run"))
+    assert proc.returncode == 3, proc.stderr
+    assert "error: non-finite" in proc.stderr and "at step 256" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_tensorboard_events_are_written_beside_metrics(finished_run):
+    events = list(finished_run.glob("events.out.tfevents.*"))
+    assert events and events[0].stat().st_size > 100
+    from tensorboardX.proto import event_pb2  # read the records back, independent of our writer
+
+    import struct
+
+    data = events[0].read_bytes()
+    tags, pos = set(), 0
+    while pos < len(data):
+        (length,) = struct.unpack("<Q", data[pos:pos + 8])
+        event = event_pb2.Event.FromString(data[pos + 12:pos + 12 + length])
+        tags |= {v.tag for v in event.summary.value}
+        pos += 12 + length + 4
+    assert {"episode_return", "loss", "option_entropy"} <= tags
