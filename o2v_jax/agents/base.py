@@ -26,6 +26,10 @@ class Agent(Protocol):
     def act(self, params: Params, obs: jax.Array, carry: Carry, key: jax.Array, deterministic: bool = False):
         """obs [B, obs] -> (action [B, act], extras dict of [B] arrays)."""
 
+    def carry_from_option(self, prev_option: jax.Array) -> Carry:
+        """The carry of a caller who tracks only the previous option [B] (< 0: episode start);
+        what `o2v_jax.load_policy` exposes."""
+
     def next_carry(self, carry: Carry, extras: dict, episode_end: jax.Array) -> Carry:
         """The carry for the next step; reset where `episode_end` [B] is set."""
 

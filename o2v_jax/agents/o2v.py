@@ -143,6 +143,10 @@ class O2VAgent:
         }
         return action, extras
 
+    def carry_from_option(self, prev_option) -> O2VCarry:
+        prev_option = jnp.asarray(prev_option, jnp.int32)
+        return O2VCarry(prev_option=jnp.maximum(prev_option, 0), is_first=prev_option < 0)
+
     def next_carry(self, carry: O2VCarry, extras: dict, episode_end) -> O2VCarry:
         return O2VCarry(prev_option=extras["option"], is_first=episode_end > 0)
 

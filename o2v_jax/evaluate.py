@@ -1,0 +1,112 @@
+"""`python -m o2v_jax.evaluate RUN_DIR [--episodes N] [--deterministic]`: run a trained policy.
+
+Loads the latest checkpoint (or `--step`), plays N whole episodes per seed in parallel (no
+auto-reset: an episode ends at termination or the run's time limit), prints mean +- std return
+and mean option duration, and writes RUN_DIR/eval.json.
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def episode_rollout(trainer, episodes: int, deterministic: bool):
+    """rollout(params, obs_stats, key) -> per-episode return [N], length [N], option segments [N]."""
+    import jax
+    import jax.numpy as jnp
+    from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
+
+    from o2v_jax import normalizer
+    from o2v_jax.envs import make_env
+
+    config, agent = trainer.config, trainer.agent
+    env = VmapWrapper(EpisodeWrapper(make_env(config.env), config.episode_length, config.action_repeat),
+                      batch_size=episodes)
+    num_steps = -(-config.episode_length // config.action_repeat)
+
+    def rollout(params, obs_stats, key):
+        k_reset, k_act = jax.random.split(key)
+        env_state = env.reset(k_reset)
+        zeros = jnp.zeros((episodes,), jnp.float32)
+        init = (env_state, agent.initial_carry(episodes), jnp.ones((episodes,), jnp.float32),
+                zeros, zeros, zeros, jnp.full((episodes,), -1, jnp.int32))
+
+        def step(carry, k):
+            env_state, agent_carry, alive, ret, length, segments, last_option = carry
+            obs = env_state.obs
+            if config.normalize_observations:
+                obs = normalizer.normalize(obs_stats, obs)
+            action, extras = agent.act(params, obs, agent_carry, k, deterministic)
+            nxt = env.step(env_state, jnp.clip(action, -1.0, 1.0))
+            option = extras.get("option", jnp.zeros((episodes,), jnp.int32))
+            new_segment = (option != last_option).astype(jnp.float32)
+            carry = (nxt, agent.next_carry(agent_carry, extras, jnp.zeros((episodes,), jnp.float32)),
+                     alive * (1.0 - nxt.done), ret + alive * nxt.reward, length + alive * config.action_repeat,
+                     segments + alive * new_segment, option)
+            return carry, None
+
+        final, _ = jax.lax.scan(step, init, jax.random.split(k_act, num_steps))
+        return final[3], final[4], final[5]
+
+    return rollout
+
+
+def evaluate(run_dir, episodes: int = 10, deterministic: bool = False, seed: int = 0, step: int | None = None,
+             write: bool = True) -> dict:
+    """Evaluate every seed of the run's checkpoint; returns (and writes) the eval record."""
+    import jax
+
+    from o2v_jax.config import ConfigError
+    from o2v_jax.policy import load_run
+
+    if episodes <= 0:
+        raise ConfigError(f"--episodes must be positive, got {episodes}")
+    run = load_run(run_dir, step)
+    rollout = episode_rollout(run.trainer, episodes, deterministic)
+    keys = jax.random.split(jax.random.PRNGKey(seed), run.config.num_seeds)
+    returns, lengths, segments = jax.device_get(
+        jax.jit(jax.vmap(rollout))(run.state.params, run.state.obs_stats, keys))  # each [seeds, N]
+    has_options = hasattr(run.trainer.agent, "num_options")
+    agent_steps = np.sum(lengths) / run.config.action_repeat
+    record = {
+        "step": run.step, "env": run.config.env, "algo": run.config.algo, "episodes_per_seed": episodes,
+        "deterministic": deterministic, "device": jax.devices()[0].device_kind,
+        "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
+        "mean_episode_length": float(np.mean(lengths)),
+        "mean_option_duration": float(agent_steps / np.sum(segments)) if has_options else None,
+        "mean_return_per_seed": [float(r) for r in np.mean(returns, axis=1)],
+        "returns": np.round(returns, 4).tolist(),
+    }
+    if write:
+        (Path(run_dir) / "eval.json").write_text(json.dumps(record, indent=2))
+    return record
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m o2v_jax.evaluate", description=__doc__.splitlines()[0])
+    p.add_argument("run_dir", metavar="RUN_DIR")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per seed (default 10)")
+    p.add_argument("--deterministic", action="store_true", help="most likely option and mean action")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the evaluation episodes")
+    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
+    args = p.parse_args(argv)
+    from o2v_jax.config import ConfigError
+
+    try:
+        record = evaluate(args.run_dir, args.episodes, args.deterministic, args.seed, args.step)
+    except ConfigError as err:  # CheckpointError included
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    duration = record["mean_option_duration"]
+    print(f"{record['env']} {record['algo']} step {record['step']:,}: return {record['mean_return']:.2f} "
+          f"+- {record['std_return']:.2f} over {len(record['returns'])} seed(s) x {args.episodes} episodes"
+          f"{'' if duration is None else f', mean option duration {duration:.2f} steps'}; "
+          f"wrote {Path(args.run_dir) / 'eval.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,80 @@
+"""A trained run used outside the trainer: load_policy and python -m o2v_jax.evaluate."""
+
+import json
+from dataclasses import replace
+
+import jax
+import numpy as np
+import pytest
+
+import o2v_jax
+from o2v_jax import evaluate as evaluate_cli
+from o2v_jax.envs.toy import PointGoals
+from o2v_jax.presets import preset
+from o2v_jax.run import RunOptions, train
+
+EPISODES = 4
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """The point_goals preset (30k steps) for two seeds: enough to shuttle between the goals."""
+    out = tmp_path_factory.mktemp("policy") / "run"
+    config = replace(preset("point_goals", accelerator=False), num_seeds=2)
+    train(config, out, RunOptions(progress=False, quiet=True, tensorboard=False))
+    return out
+
+
+def test_policy_shapes_options_and_action_bounds(trained_run):
+    policy = o2v_jax.load_policy(trained_run)
+    key = jax.random.PRNGKey(0)
+    obs = np.array([[0.1, -0.2, 1.0, 0.0], [0.5, 0.5, 0.0, 1.0], [-0.9, 0.3, 1.0, 0.0]], np.float32)
+    action, option = policy(obs, np.array([-1, 0, 3]), key)
+    assert action.shape == (3, 2) and option.shape == (3,)
+    assert np.all(np.abs(action) <= 1.0) and np.all((option >= 0) & (option < 4))
+    single_action, single_option = policy(obs[0], -1, key)
+    assert single_action.shape == (2,) and single_option.shape == ()
+    # Sampling depends on the key; the deterministic policy does not.
+    other, _ = policy(obs, np.array([-1, 0, 3]), jax.random.PRNGKey(1))
+    assert not np.allclose(action, other)
+    greedy = o2v_jax.load_policy(trained_run, deterministic=True)
+    np.testing.assert_array_equal(greedy(obs, 0, key)[0], greedy(obs, 0, jax.random.PRNGKey(5))[0])
+    with pytest.raises(o2v_jax.checkpoint.CheckpointError, match="seed_index 2 out of range"):
+        o2v_jax.load_policy(trained_run, seed_index=2)
+
+
+def test_evaluate_matches_a_plain_python_loop_over_load_policy(trained_run, capsys):
+    assert evaluate_cli.main([str(trained_run), "--episodes", str(EPISODES), "--deterministic"]) == 0
+    printed = capsys.readouterr().out
+    record = json.loads((trained_run / "eval.json").read_text())
+    assert f"return {record['mean_return']:.2f} +- {record['std_return']:.2f}" in printed
+    assert record["step"] == 30_720 and record["deterministic"] is True
+    assert np.array(record["returns"]).shape == (2, EPISODES)
+    # A random policy earns ~1.5 in 50 steps; the trained shuttle most of the optimal ~10.
+    assert record["mean_return"] > 6.0, record
+
+    # The same episodes, stepped one at a time through the loaded policy: same returns.
+    env = PointGoals()
+    run_keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    steps, segments = 0, 0
+    for seed_index in range(2):
+        policy = o2v_jax.load_policy(trained_run, deterministic=True, seed_index=seed_index)
+        reset_key, _ = jax.random.split(run_keys[seed_index])
+        for episode, env_key in enumerate(jax.random.split(reset_key, EPISODES)):
+            state, prev, total = env.reset(env_key), -1, 0.0
+            for _ in range(50):
+                action, option = policy(state.obs, prev, jax.random.PRNGKey(0))
+                segments += int(option) != prev
+                prev = int(option)
+                state = env.step(state, action)
+                total += float(state.reward)
+                steps += 1
+            assert total == pytest.approx(record["returns"][seed_index][episode], abs=1e-3)
+    assert record["mean_option_duration"] == pytest.approx(steps / segments)
+
+
+def test_evaluate_of_a_missing_run_is_one_clear_line(tmp_path, capsys):
+    assert evaluate_cli.main([str(tmp_path / "nope")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: run directory") and "does not exist" in err and err.count("\n") == 1
+    assert evaluate_cli.main([str(tmp_path), "--episodes", "0"]) == 2
