@@ -23,6 +23,7 @@ class HParams(flax.struct.PyTreeNode):
     value_coef: float = 0.5
     max_grad_norm: float = 0.5  # 0 disables clipping
     reward_scaling: float = 1.0
+    termination_reg: float = 0.01  # PPOC's deliberation margin xi in the termination gradient
 
     def as_arrays(self) -> "HParams":
         return HParams(**{f.name: jnp.asarray(getattr(self, f.name), jnp.float32) for f in dataclasses.fields(self)})
@@ -64,6 +65,12 @@ class TrainConfig:
     """Hidden widths of the critic Q_O[s, .]."""
     critic_activation: str = "tanh"
     """Critic activation: tanh, relu or swish."""
+    actor_activation: str = ""
+    """Policy-network activation; '' is the algorithm's own (O2V decoder: relu; baselines: tanh)."""
+    squash_actions: bool = False
+    """Baselines: Brax's tanh-Gaussian (action = tanh(sample)) instead of a Gaussian with tanh mean."""
+    state_dependent_std: bool = True
+    """PPO: std from the policy network (True) or one learned parameter per action dim (Brax)."""
     first_option_hidden: int = 64
     """Hidden width of the first-step option head P(o_0 | s_0)."""
     dropout: float = 0.0
@@ -78,6 +85,9 @@ class TrainConfig:
     """Running mean/std normalisation of observations inside the loop."""
     normalize_advantages: bool = True
     """Standardise each advantage over the whole batch (authors' choice)."""
+    gae_horizon: int = 0
+    """Cut GAE into segments of this many steps, each bootstrapping from its last value (Brax
+    PPO's unroll_length); 0: one segment per unroll. Must divide unroll_length."""
     iterations_per_chunk: int = 0
     """Iterations per jitted chunk between host logs; 0 picks about 20 log points per run."""
     seed: int = 0
@@ -144,6 +154,10 @@ def validate(config: TrainConfig) -> None:
         widths = getattr(config, name)
         if not widths or any(h <= 0 for h in widths):
             raise ConfigError(f"{name} widths must be positive, got {widths}")
+    if config.actor_activation not in ("",) + ACTIVATIONS:
+        raise ConfigError(f"unknown actor_activation {config.actor_activation!r}; valid: {', '.join(ACTIVATIONS)}")
+    if config.gae_horizon < 0 or (config.gae_horizon and config.unroll_length % config.gae_horizon):
+        raise ConfigError(f"gae_horizon {config.gae_horizon} must be 0 or divide unroll_length {config.unroll_length}")
     if config.critic_activation not in ACTIVATIONS:
         raise ConfigError(f"unknown critic_activation {config.critic_activation!r}; valid: {', '.join(ACTIVATIONS)}")
     if config.batch_size % config.num_minibatches:
@@ -160,6 +174,8 @@ def validate(config: TrainConfig) -> None:
     hp = config.hparams
     if not 0.0 < hp.discount <= 1.0 or not 0.0 <= hp.gae_lambda <= 1.0:
         raise ConfigError("discount must be in (0, 1] and gae_lambda in [0, 1]")
+    if hp.termination_reg < 0:
+        raise ConfigError(f"termination_reg must be >= 0, got {hp.termination_reg}")
     if hp.learning_rate <= 0 or hp.clip_eps <= 0 or hp.max_grad_norm < 0:
         raise ConfigError("learning_rate and clip_eps must be positive, max_grad_norm >= 0 (0: no clipping)")
 

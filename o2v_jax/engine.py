@@ -57,6 +57,14 @@ def _flatten_time(tree):
     return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tree)
 
 
+def gae_cuts(episode_end: jax.Array, horizon: int) -> jax.Array:
+    """[T, B] where the GAE recursion stops: episode ends, and every `horizon` steps (0: never)."""
+    if horizon <= 0:
+        return episode_end
+    segment_end = (jnp.arange(episode_end.shape[0]) % horizon == horizon - 1)[:, None]
+    return jnp.maximum(episode_end, segment_end.astype(episode_end.dtype))
+
+
 def clip_by_global_norm(grads, max_norm):
     """Rescale to at most max_norm; max_norm 0 leaves the gradients as they are."""
     norm = optax.global_norm(grads)
@@ -176,8 +184,8 @@ class Trainer:
         bootstrap = bootstrap.reshape(traj.reward.shape)
         termination = traj.termination if cfg.bootstrap_truncation else traj.episode_end
         targets = self.agent.targets(
-            traj.reward * hp.reward_scaling, termination, traj.episode_end, traj.extras, bootstrap, hp,
-            cfg.normalize_advantages,
+            traj.reward * hp.reward_scaling, termination, gae_cuts(traj.episode_end, cfg.gae_horizon), traj.extras,
+            bootstrap, hp, cfg.normalize_advantages,
         )
         batch = Minibatch(obs=_flatten_time(obs), action=_flatten_time(traj.action), extras=flat_extras,
                           targets=_flatten_time(targets))

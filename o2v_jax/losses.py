@@ -11,16 +11,22 @@ def ppo_clip_objective(
     logp_old: jax.Array,  # [N]
     advantages: jax.Array,  # [N]
     clip_eps: float | jax.Array,
+    mask: jax.Array | None = None,  # [N] 1 where the sample counts (e.g. a decision was taken)
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Negated clipped surrogate (a loss to minimise) and its diagnostics."""
     log_ratio = logp_new - logp_old
     ratio = jnp.exp(log_ratio)
     unclipped = ratio * advantages
     clipped = jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantages
-    loss = -jnp.mean(jnp.minimum(unclipped, clipped))
+    if mask is None:
+        mean = jnp.mean
+    else:
+        mask = mask.astype(logp_new.dtype)
+        mean = lambda x: jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+    loss = -mean(jnp.minimum(unclipped, clipped))
     # (ratio - 1) - log ratio: the low-variance, non-negative KL estimator (Schulman's k3).
-    approx_kl = jnp.mean((ratio - 1.0) - log_ratio)
-    clip_frac = jnp.mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32))
+    approx_kl = mean((ratio - 1.0) - log_ratio)
+    clip_frac = mean((jnp.abs(ratio - 1.0) > clip_eps).astype(jnp.float32))
     return loss, {"approx_kl": approx_kl, "clip_frac": clip_frac}
 
 

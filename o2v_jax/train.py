@@ -17,20 +17,23 @@ _CONFIG_FLAGS = {
     "total_steps": int, "num_envs": int, "unroll_length": int, "num_epochs": int, "num_minibatches": int,
     "episode_length": int, "action_repeat": int, "num_options": int, "embed_dim": int, "num_heads": int,
     "ff_dim": int, "dropout": float, "iterations_per_chunk": int, "seed": int, "num_seeds": int,
+    "gae_horizon": int,
 }
 _HPARAM_FLAGS = {
     "lr": "learning_rate", "clip_eps": "clip_eps", "discount": "discount", "gae_lambda": "gae_lambda",
     "option_entropy": "option_entropy_coef", "action_entropy": "action_entropy_coef",
     "value_coef": "value_coef", "max_grad_norm": "max_grad_norm", "reward_scaling": "reward_scaling",
+    "termination_reg": "termination_reg",
 }
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m o2v_jax.train", description=__doc__.splitlines()[0])
     p.add_argument("--env", default=None, help="environment name (default: ant)")
-    p.add_argument("--algo", default=None, help="algorithm (default: o2v)")
-    p.add_argument("--preset", choices=("auto", "cpu", "gpu"), default="auto",
-                   help="default settings family; auto picks by the JAX backend")
+    p.add_argument("--algo", default=None, help="o2v (default), ppo, dac, ppoc or ahp")
+    p.add_argument("--preset", choices=("auto", "cpu", "gpu", "brax"), default="auto",
+                   help="default settings family; auto picks cpu or gpu by the JAX backend; brax: Brax's own "
+                        "PPO settings and networks (algo ppo)")
     p.add_argument("--out", default=None, help="run directory (default: runs/ENV-ALGO-TIME)")
     for name, typ in _CONFIG_FLAGS.items():
         p.add_argument("--" + name.replace("_", "-"), type=typ, default=None)
@@ -39,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hidden", default=None, help="decoder hidden widths, comma-separated, e.g. 64,64")
     p.add_argument("--critic-hidden", default=None, help="critic hidden widths, comma-separated")
     p.add_argument("--critic-activation", choices=ACTIVATIONS, default=None)
+    p.add_argument("--actor-activation", choices=ACTIVATIONS, default=None,
+                   help="policy activation (default: relu for o2v's decoder, tanh for the baselines)")
+    p.add_argument("--squash-actions", action="store_true", help="baselines: Brax's tanh-Gaussian policy")
     p.add_argument("--update-mode", choices=UPDATE_MODES, default=None)
     p.add_argument("--no-detach-embeddings", action="store_true", help="let decoder/critic gradients reach the embeddings")
     p.add_argument("--no-bootstrap-truncation", action="store_true", help="treat time limits as terminal (authors)")
@@ -71,6 +77,10 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
                 raise ConfigError(f"{flag} must be comma-separated integers, got {text!r}") from None
     if args.critic_activation is not None:
         changes["critic_activation"] = args.critic_activation
+    if args.actor_activation is not None:
+        changes["actor_activation"] = args.actor_activation
+    if args.squash_actions:
+        changes["squash_actions"] = True
     if args.update_mode is not None:
         changes["update_mode"] = args.update_mode
     if args.no_detach_embeddings:
@@ -85,13 +95,18 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
 
 def config_from_args(args: argparse.Namespace, accelerator: bool) -> TrainConfig:
     from o2v_jax.envs import ENV_NAMES
+    from o2v_jax import presets
     from o2v_jax.presets import preset
 
     env = args.env or "ant"
     if env not in ENV_NAMES:  # before the preset lookup, so the message lists the choices
         raise ConfigError(f"unknown env {env!r}; valid: {', '.join(ENV_NAMES)}")
-    use_gpu = accelerator if args.preset == "auto" else args.preset == "gpu"
-    config = replace(preset(env, use_gpu), algo=args.algo or "o2v")
+    if args.preset == "brax":
+        config = presets.brax_ppo(env)
+    else:
+        use_gpu = accelerator if args.preset == "auto" else args.preset == "gpu"
+        config = preset(env, use_gpu)
+    config = replace(config, algo=args.algo or config.algo)
     changes, hp = _changes_from_args(args)
     config = replace(config, **changes, hparams=replace(config.hparams, **hp))
     validate(config)

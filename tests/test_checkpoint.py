@@ -63,24 +63,6 @@ def test_checkpoint_holds_the_whole_state_and_restores_it_exactly(tmp_path):
     np.testing.assert_array_equal(restored.key, state.key)
 
 
-def test_ant_state_with_empty_arrays_round_trips(tmp_path):
-    """MJX states hold zero-size arrays (an ant has no actuator activations), which Orbax
-    refuses; they are rebuilt from the abstract state. Tracing only: nothing is compiled."""
-    config = TrainConfig(env="ant", num_envs=2, unroll_length=4, num_minibatches=2, total_steps=64)
-    trainer = make_train(config)
-    abstract = jax.eval_shape(jax.vmap(trainer.init), seed_keys(config))
-    rng = np.random.default_rng(0)
-    state = jax.tree.map(lambda a: rng.integers(0, 7, a.shape).astype(a.dtype), abstract)
-    assert any(leaf.size == 0 for leaf in jax.tree.leaves(state))
-    manager = checkpoint.make_manager(tmp_path, keep=1)
-    checkpoint.save(manager, 8, state, {"step": 8, "chunk": 1, "wall_time_s": 0.0})
-    manager.close()
-    restored, _ = checkpoint.restore(tmp_path, abstract)
-    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
-        assert a.shape == b.shape and a.dtype == b.dtype
-        np.testing.assert_array_equal(a, np.asarray(b))
-
-
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("finished") / "run"

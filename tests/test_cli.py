@@ -37,7 +37,7 @@ def test_cli_tiny_run_writes_its_files(tmp_path):
     "args, message",
     [
         (["--env", "antt"], "unknown env 'antt'; valid: ant,"),
-        (["--algo", "sac"], "unknown algo 'sac'; valid: o2v"),
+        (["--algo", "sac"], "unknown algo 'sac'; valid: ahp, dac, o2v, ppo, ppoc"),
         (["--num-envs", "0"], "num_envs must be positive"),
         (["--num-minibatches", "7"], "not divisible by num_minibatches = 7"),
         (["--embed-dim", "10", "--num-heads", "3"], "not divisible by num_heads"),

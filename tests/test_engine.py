@@ -91,3 +91,22 @@ def test_mjx_ant_smoke():
         assert np.isfinite(metrics[name]), name
     assert finite(state.params) and finite(state.obs_stats)
     assert float(state.obs_stats.count) == 2 * 4 * 8
+
+
+def test_mjx_ant_state_with_empty_arrays_checkpoints_exactly(tmp_path):
+    """MJX states hold zero-size arrays (an ant has no actuator activations), which Orbax
+    refuses; they are rebuilt from the abstract state on restore."""
+    from o2v_jax import checkpoint
+
+    config = TrainConfig(env="ant", num_envs=4, unroll_length=8, num_minibatches=2, num_epochs=1,
+                         total_steps=64, iterations_per_chunk=1)
+    state = jax.jit(make_train(config).init)(jax.random.PRNGKey(1))
+    assert any(leaf.size == 0 for leaf in jax.tree.leaves(state))
+    manager = checkpoint.make_manager(tmp_path, keep=1)
+    checkpoint.save(manager, 8, state, {"step": 8, "chunk": 1, "wall_time_s": 0.0})
+    manager.close()
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state)
+    restored, _ = checkpoint.restore(tmp_path, abstract)
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
+        assert a.shape == b.shape and a.dtype == b.dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -29,6 +29,7 @@ class O2VNetwork(nn.Module):
     num_heads: int = 1
     ff_dim: int = 50
     hidden: tuple[int, ...] = (64, 64)
+    activation: str = "relu"
     critic_hidden: tuple[int, ...] = (64, 64)
     critic_activation: str = "tanh"
     first_option_hidden: int = 64
@@ -79,8 +80,9 @@ class O2VNetwork(nn.Module):
     def action_dist(self, obs, option):
         """Mean and std [B, A] of the Gaussian P(a_t | s_t, o_t)."""
         x = jnp.concatenate([obs, self._embed(option, self.detach_embeddings)], axis=-1)
+        act = {"tanh": nn.tanh, "relu": nn.relu, "swish": nn.swish}[self.activation]
         for layer in self.decoder:
-            x = nn.relu(layer(x))
+            x = act(layer(x))
         return nn.tanh(self.mean_head(x)), nn.softplus(self.std_head(x)) + MIN_STD
 
     def q_values(self, obs):
@@ -230,6 +232,7 @@ def make_o2v_agent(config: TrainConfig, obs_size: int, action_size: int) -> O2VA
         num_heads=config.num_heads,
         ff_dim=config.ff_dim,
         hidden=tuple(config.hidden),
+        activation=config.actor_activation or "relu",
         critic_hidden=tuple(config.critic_hidden),
         critic_activation=config.critic_activation,
         first_option_hidden=config.first_option_hidden,

@@ -1,0 +1,119 @@
+"""AHP, the augmented hierarchical policy (Levy & Shimkin 2011): the option framework as one
+flat policy on the augmented state (s, o_prev) whose action is the triple (b, o, a): terminate
+b ~ beta_{o_prev}(s) (b = 1 at an episode's start), option o ~ pi_O(.|s) if b else o_prev,
+action a ~ pi_o(.|s). One PPO ratio on the joint likelihood, advantage against the augmented
+value V(s, o_prev) = (1 - beta_{o_prev}(s)) Q(s, o_prev) + beta_{o_prev}(s) sum_o pi_O(o|s) Q(s, o).
+"""
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from o2v_jax import losses
+from o2v_jax.agents.base import Minibatch
+from o2v_jax.agents.common import GaussianHead, option_rollout_metrics, take, two_mdp_targets
+from o2v_jax.agents.dac import OptionCarry, OptionCriticNetwork, option_network
+from o2v_jax.agents.ppoc import arrival_value
+
+TINY = 1e-8
+
+
+def joint_log_prob(beta_prev, master_logits, action_logp, option, terminate, is_first):
+    """log P(b, o, a | s, o_prev) [B]: beta_prev [B], master_logits [B, K], action_logp [B] =
+    log pi_o(a|s), option [B], terminate [B] in {0, 1}, is_first [B] (b = 1 is certain there)."""
+    log_b = jnp.where(terminate > 0, jnp.log(beta_prev + TINY), jnp.log(1.0 - beta_prev + TINY))
+    log_b = jnp.where(is_first, 0.0, log_b)
+    log_o = jnp.where(terminate > 0, losses.categorical_log_prob(master_logits, option), 0.0)
+    return log_b + log_o + action_logp
+
+
+def augmented_value(beta, q, master_probs, prev_option, is_first):
+    """V(s, o_prev) [B]; at an episode's start sum_o pi_O(o|s) Q(s, o)."""
+    v = jnp.sum(master_probs * q, -1)
+    return jnp.where(is_first, v, arrival_value(beta, q, master_probs, prev_option))
+
+
+@dataclass(frozen=True)
+class AHPAgent:
+    network: OptionCriticNetwork
+    head: GaussianHead
+    obs_size: int
+    loss_groups: tuple[str, ...] = ("joint",)
+
+    @property
+    def num_options(self) -> int:
+        return self.network.num_options
+
+    def init(self, key):
+        return self.network.init(key, jnp.zeros((1, self.obs_size), jnp.float32))
+
+    def initial_carry(self, num_envs: int) -> OptionCarry:
+        return OptionCarry(prev_option=jnp.zeros((num_envs,), jnp.int32), is_first=jnp.ones((num_envs,), bool))
+
+    def carry_from_option(self, prev_option) -> OptionCarry:
+        prev_option = jnp.asarray(prev_option, jnp.int32)
+        return OptionCarry(prev_option=jnp.maximum(prev_option, 0), is_first=prev_option < 0)
+
+    def next_carry(self, carry, extras, episode_end) -> OptionCarry:
+        return OptionCarry(prev_option=extras["option"], is_first=episode_end > 0)
+
+    def act(self, params, obs, carry: OptionCarry, key, deterministic: bool = False):
+        k_term, k_option, k_action = jax.random.split(key, 3)
+        actors, beta, master_logits, q = self.network.apply(params, obs)
+        beta_prev = take(beta, carry.prev_option)
+        if deterministic:
+            terminate, chosen = beta_prev > 0.5, jnp.argmax(master_logits, -1)
+        else:
+            terminate = jax.random.uniform(k_term, beta_prev.shape) < beta_prev
+            chosen = jax.random.categorical(k_option, master_logits)
+        terminate = (terminate | carry.is_first).astype(jnp.float32)
+        option = jnp.where(terminate > 0, chosen, carry.prev_option).astype(jnp.int32)
+        raw = jnp.take_along_axis(actors, option[:, None, None], axis=1)[:, 0]
+        x, action, action_logp = self.head.sample(raw, k_action, deterministic)
+        extras = {"option": option, "prev_option": carry.prev_option, "is_first": carry.is_first,
+                  "terminate": terminate, "raw_action": x,
+                  "joint_logp": joint_log_prob(beta_prev, master_logits, action_logp, option, terminate,
+                                               carry.is_first),
+                  "v_aug": augmented_value(beta, q, jax.nn.softmax(master_logits), carry.prev_option, carry.is_first),
+                  "q_option": take(q, option)}
+        return action, extras
+
+    def bootstrap_values(self, params, next_obs, extras):
+        _, beta, master_logits, q = self.network.apply(params, next_obs)
+        return arrival_value(beta, q, jax.nn.softmax(master_logits), extras["option"])
+
+    def targets(self, rewards, terminations, episode_ends, extras, bootstrap, hparams, normalize: bool):
+        # option_*: the joint policy's advantage and V(s, o_prev)'s target; action_ret: Q(s, o_t)'s.
+        return two_mdp_targets(rewards, terminations, episode_ends, extras, bootstrap, hparams, normalize,
+                               high_value="v_aug", low_value="q_option")
+
+    def loss_terms(self, params, batch: Minibatch, hparams, key):
+        ex, tg = batch.extras, batch.targets
+        actors, beta, master_logits, q = self.network.apply(params, batch.obs)
+        raw = jnp.take_along_axis(actors, ex["option"][:, None, None], axis=1)[:, 0]
+        action_logp = self.head.log_prob(raw, ex["raw_action"])
+        beta_prev = take(beta, ex["prev_option"])
+        logp = joint_log_prob(beta_prev, master_logits, action_logp, ex["option"], ex["terminate"], ex["is_first"])
+        pg, stats = losses.ppo_clip_objective(logp, ex["joint_logp"], tg["option_adv"], hparams.clip_eps)
+        option_entropy = losses.categorical_entropy(master_logits).mean()
+        action_entropy = self.head.entropy(raw, key).mean()
+        master_probs = jax.lax.stop_gradient(jax.nn.softmax(master_logits))
+        v_aug = augmented_value(jax.lax.stop_gradient(beta), q, master_probs, ex["prev_option"], ex["is_first"])
+        value_loss = 0.5 * jnp.mean(jnp.square(v_aug - tg["option_ret"]))
+        q_loss = 0.5 * jnp.mean(jnp.square(take(q, ex["option"]) - tg["action_ret"]))
+        loss = (pg - hparams.option_entropy_coef * option_entropy - hparams.action_entropy_coef * action_entropy
+                + hparams.value_coef * (value_loss + q_loss))
+        metrics = {"joint_pg_loss": pg, "joint_approx_kl": stats["approx_kl"], "joint_clip_frac": stats["clip_frac"],
+                   "option_value_loss": value_loss, "action_value_loss": q_loss, "option_entropy": option_entropy,
+                   "action_entropy": action_entropy, "termination_prob": jnp.mean(beta_prev),
+                   "action_std": self.head.std(raw).mean()}
+        return {"joint": loss}, metrics
+
+    def rollout_metrics(self, extras: dict) -> dict:
+        return option_rollout_metrics(extras, self.num_options)
+
+
+def make_ahp_agent(config, obs_size: int, action_size: int) -> AHPAgent:
+    return AHPAgent(network=option_network(config, action_size), head=GaussianHead(squash=config.squash_actions),
+                    obs_size=obs_size)

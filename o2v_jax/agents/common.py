@@ -1,0 +1,109 @@
+"""Pieces the baseline agents share: MLPs (one, or K of them as one batched computation), the
+Gaussian action head, GAE targets of the two augmented MDPs, and option statistics."""
+
+from typing import Callable, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from o2v_jax import gae as gae_lib
+from o2v_jax import losses
+
+ACTIVATIONS: dict[str, Callable] = {"tanh": nn.tanh, "relu": nn.relu, "swish": nn.swish}
+MIN_STD = 1e-3
+
+
+class MLP(nn.Module):
+    widths: tuple[int, ...]
+    out: int
+    activation: str = "tanh"
+    out_scale: float = 1.0  # orthogonal gain of the output layer (small for policy heads)
+
+    @nn.compact
+    def __call__(self, x):
+        act = ACTIVATIONS[self.activation]
+        for i, w in enumerate(self.widths):
+            x = act(nn.Dense(w, kernel_init=nn.initializers.orthogonal(jnp.sqrt(2.0)), name=f"hidden_{i}")(x))
+        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale), name="out")(x)
+
+
+def option_mlps(num_options: int, widths, out: int, activation: str, out_scale: float = 1.0) -> nn.Module:
+    """K independent MLPs evaluated as one batched computation: x [B, in] -> [B, K, out]."""
+    batched = nn.vmap(MLP, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=None, out_axes=1,
+                      axis_size=num_options)
+    return batched(widths=tuple(widths), out=out, activation=activation, out_scale=out_scale)
+
+
+class GaussianHead(NamedTuple):
+    """The action distribution of a raw head output [..., 2A].
+
+    squash=False: mean tanh(loc), std softplus(.) + 1e-3, the sample is the action (O2V's
+    decoder). squash=True: Brax's tanh-normal, the action is tanh(sample) and log-probs and
+    entropy carry the tanh log-determinant.
+    """
+
+    squash: bool
+
+    def split(self, raw):
+        loc, scale = jnp.split(raw, 2, axis=-1)
+        mean = loc if self.squash else nn.tanh(loc)
+        return mean, nn.softplus(scale) + MIN_STD
+
+    def sample(self, raw, key, deterministic: bool):
+        """(pre-squash sample, action for the environment, log-prob of the sample)."""
+        mean, std = self.split(raw)
+        x = mean if deterministic else mean + std * jax.random.normal(key, mean.shape)
+        return x, (jnp.tanh(x) if self.squash else x), self.log_prob(raw, x)
+
+    def log_prob(self, raw, x):
+        mean, std = self.split(raw)
+        logp = losses.gaussian_log_prob(x, mean, std)
+        return logp - jnp.sum(_tanh_log_det(x), axis=-1) if self.squash else logp
+
+    def entropy(self, raw, key):
+        mean, std = self.split(raw)
+        ent = losses.gaussian_entropy(std)
+        if not self.squash:
+            return ent
+        # Like Brax: a one-sample estimate of the squashed entropy's log-determinant term.
+        x = mean + std * jax.random.normal(key, mean.shape)
+        return ent + jnp.sum(_tanh_log_det(x), axis=-1)
+
+    def std(self, raw):
+        return self.split(raw)[1]
+
+
+def _tanh_log_det(x):
+    # log(1 - tanh(x)^2), written stably as Brax (and TFP) do.
+    return 2.0 * (jnp.log(2.0) - x - jax.nn.softplus(-2.0 * x))
+
+
+def two_mdp_targets(rewards, terminations, episode_ends, extras, bootstrap, hparams, normalize: bool,
+                    high_value: str, low_value: str) -> dict:
+    """GAE for the high MDP (advantage against extras[high_value]) and the low MDP (against
+    extras[low_value]), both bootstrapping from `bootstrap`."""
+
+    def one(values):
+        est = gae_lib.gae(rewards, values, bootstrap, terminations, episode_ends, hparams.discount, hparams.gae_lambda)
+        adv = gae_lib.normalize(est.advantages) if normalize else est.advantages
+        return adv, est.returns
+
+    option_adv, option_ret = one(extras[high_value])
+    action_adv, action_ret = one(extras[low_value])
+    return {"option_adv": option_adv, "option_ret": option_ret, "action_adv": action_adv, "action_ret": action_ret}
+
+
+def option_rollout_metrics(extras: dict, num_options: int) -> dict:
+    """Mean steps an option stays active, and how often each option is active."""
+    option, prev, first = extras["option"], extras["prev_option"], extras["is_first"]
+    switches = jnp.sum((option != prev) & ~first) + jnp.sum(first)
+    usage = jnp.mean(jax.nn.one_hot(option, num_options), axis=tuple(range(option.ndim)))
+    out = {"option_duration": option.size / jnp.maximum(switches, 1)}
+    out.update({f"option_usage_{k}": usage[k] for k in range(num_options)})
+    return out
+
+
+def take(values, index):
+    """values [..., K], index [...] -> values[..., index]."""
+    return jnp.take_along_axis(values, index[..., None], axis=-1)[..., 0]

@@ -1,0 +1,156 @@
+"""The baselines in the same engine: PPO, DAC+PPO, PPOC, AHP."""
+
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import o2v_jax
+from o2v_jax import gae as gae_lib
+from o2v_jax.agents import AGENT_NAMES
+from o2v_jax.agents.ahp import augmented_value, joint_log_prob
+from o2v_jax.agents.common import GaussianHead
+from o2v_jax.agents.dac import high_policy_probs
+from o2v_jax.agents.ppoc import arrival_value
+from o2v_jax.config import ConfigError, TrainConfig, validate
+from o2v_jax.engine import gae_cuts, make_train
+from o2v_jax.evaluate import evaluate
+from o2v_jax.presets import preset
+from o2v_jax.run import RunOptions, train
+
+
+def test_all_five_algorithms_are_registered():
+    assert set(AGENT_NAMES) == {"o2v", "ppo", "dac", "ppoc", "ahp"}
+
+
+def test_dac_high_policy_against_hand_computed_values():
+    beta_prev = jnp.array([0.3, 0.3, 1.0, 0.0])
+    master = jnp.array([[0.2, 0.5, 0.3]] * 4)
+    prev = jnp.array([1, 1, 0, 2])
+    first = jnp.array([False, True, False, False])
+    probs = high_policy_probs(beta_prev, master, prev, first)
+    expected = np.array([
+        [0.3 * 0.2, 0.7 + 0.3 * 0.5, 0.3 * 0.3],  # continue o_prev = 1 with prob 1 - beta
+        [0.2, 0.5, 0.3],  # first step: the master policy alone
+        [0.2, 0.5, 0.3],  # beta = 1: always re-choose
+        [0.0, 0.0, 1.0],  # beta = 0: never leave o_prev = 2
+    ])
+    np.testing.assert_allclose(probs, expected, atol=1e-6)
+    np.testing.assert_allclose(probs.sum(-1), 1.0, atol=1e-6)
+
+
+def test_ahp_joint_likelihood_against_a_direct_computation():
+    beta = 0.25
+    pi = np.array([0.1, 0.6, 0.3])
+    log_pa = -1.7  # log pi_o(a | s) of the sampled action
+    logits = jnp.log(jnp.array([pi] * 4))
+    got = joint_log_prob(
+        beta_prev=jnp.full((4,), beta), master_logits=logits, action_logp=jnp.full((4,), log_pa),
+        option=jnp.array([2, 1, 1, 0]), terminate=jnp.array([1.0, 0.0, 1.0, 1.0]),
+        is_first=jnp.array([False, False, False, True]))
+    expected = [
+        np.log(beta) + np.log(pi[2]) + log_pa,  # terminate, pick option 2
+        np.log(1 - beta) + log_pa,  # continue o_prev = 1: the option is then certain
+        np.log(beta) + np.log(pi[1]) + log_pa,  # terminate and re-pick the same option
+        np.log(pi[0]) + log_pa,  # episode start: b = 1 is certain
+    ]
+    np.testing.assert_allclose(got, expected, rtol=1e-5)
+
+
+def test_option_values_upon_arrival_and_augmented():
+    beta = jnp.array([[0.5, 0.2]])
+    q = jnp.array([[1.0, 3.0]])
+    pi = jnp.array([[0.25, 0.75]])
+    v = 0.25 * 1.0 + 0.75 * 3.0
+    np.testing.assert_allclose(arrival_value(beta, q, pi, jnp.array([1])), [(1 - 0.2) * 3.0 + 0.2 * v])
+    np.testing.assert_allclose(augmented_value(beta, q, pi, jnp.array([0]), jnp.array([False])), [0.5 * 1.0 + 0.5 * v])
+    np.testing.assert_allclose(augmented_value(beta, q, pi, jnp.array([0]), jnp.array([True])), [v])
+
+
+def test_tanh_gaussian_density_integrates_to_one_over_actions():
+    """The squashed log-prob carries the right log-determinant: its density over y = tanh(x)
+    integrates to 1 on (-1, 1), and the plain Gaussian's does not match it."""
+    head = GaussianHead(squash=True)
+    raw = jnp.array([[0.3, 0.2]])  # loc 0.3, std softplus(0.2) + 1e-3
+    y = np.linspace(-1 + 1e-7, 1 - 1e-7, 400_001)
+    x = jnp.asarray(np.arctanh(y))[:, None]
+    density = np.exp(np.asarray(head.log_prob(jnp.broadcast_to(raw, (len(y), 2)), x)))
+    assert np.trapezoid(density, y) == pytest.approx(1.0, abs=1e-3)
+    # The one-sample entropy estimate averages to the numerical entropy -E[log p(y)].
+    numeric = -np.trapezoid(density * np.log(density + 1e-30), y)
+    samples = jax.vmap(lambda k: head.entropy(raw, k))(jax.random.split(jax.random.PRNGKey(0), 20_000))
+    assert float(samples.mean()) == pytest.approx(numeric, abs=0.02)
+
+
+def test_gae_cuts_equal_gae_on_each_segment_separately():
+    T, B, h = 6, 3, 3
+    rng = np.random.default_rng(0)
+    rewards, values, boot = (jnp.asarray(rng.normal(size=(T, B)), jnp.float32) for _ in range(3))
+    ends = jnp.zeros((T, B)).at[1, 0].set(1.0)
+    cuts = gae_cuts(ends, h)
+    np.testing.assert_array_equal(np.asarray(cuts)[:, 1], [0, 0, 1, 0, 0, 1])
+    np.testing.assert_array_equal(np.asarray(cuts)[:, 0], [0, 1, 1, 0, 0, 1])
+    whole = gae_lib.gae(rewards, values, boot, ends, cuts, 0.9, 0.8).advantages
+    parts = [gae_lib.gae(rewards[s:s + h], values[s:s + h], boot[s:s + h], ends[s:s + h], ends[s:s + h], 0.9, 0.8)
+             .advantages for s in range(0, T, h)]
+    np.testing.assert_allclose(whole, jnp.concatenate(parts), atol=1e-6)
+    with pytest.raises(ConfigError, match="gae_horizon 5 must be 0 or divide unroll_length 64"):
+        validate(TrainConfig(gae_horizon=5))
+
+
+def test_per_option_heads_are_one_batched_computation():
+    config = TrainConfig(env="point_goals", algo="dac", num_options=3, hidden=(16, 16))
+    trainer = make_train(config)
+    params = trainer.agent.init(jax.random.PRNGKey(0))["params"]
+    assert params["actors"]["hidden_0"]["kernel"].shape == (3, 4, 16)  # [K, obs, hidden]
+    assert params["terminations"]["out"]["kernel"].shape == (3, 16, 1)
+    a = params["actors"]["hidden_0"]["kernel"]
+    assert not np.allclose(a[0], a[1])  # independently initialised
+
+
+@pytest.mark.parametrize("algo", ["ppo", "dac", "ppoc", "ahp"])
+def test_every_baseline_solves_point_goals(algo):
+    """The point_goals preset from a fixed seed: from a random policy's ~2 to most of the ~10
+    an optimal shuttle earns in 50 steps."""
+    config = replace(preset("point_goals", accelerator=False), algo=algo)
+    _, metrics = jax.jit(make_train(config).train)(jax.random.PRNGKey(0))
+    returns = np.asarray(metrics["episode_return"])
+    assert returns[0] < 4.0 and returns[-3:].mean() > 8.0, returns
+    if algo != "ppo":
+        assert float(metrics["option_duration"][-1]) > 1.0
+
+
+def test_flat_ppo_runs_evaluates_and_loads_without_options(tmp_path):
+    config = TrainConfig(env="point_goals", algo="ppo", total_steps=512, num_envs=8, unroll_length=16,
+                         num_minibatches=2, episode_length=50, squash_actions=True, gae_horizon=4)
+    train(config, tmp_path / "run", RunOptions(progress=False, quiet=True, tensorboard=False))
+    record = evaluate(tmp_path / "run", episodes=2)
+    assert record["algo"] == "ppo" and record["mean_option_duration"] is None
+    policy = o2v_jax.load_policy(tmp_path / "run")
+    action, option = policy(jnp.zeros((3, 4)), -1, jax.random.PRNGKey(0))
+    assert action.shape == (3, 2) and np.all(np.asarray(option) == -1) and np.all(np.abs(action) < 1.0)
+
+
+def test_brax_preset_is_brax_ppo_on_ant():
+    from o2v_jax.train import build_parser, config_from_args
+
+    config = config_from_args(build_parser().parse_args(["--env", "ant", "--preset", "brax"]), accelerator=False)
+    assert config.algo == "ppo" and config.num_envs == 4096 and config.unroll_length == 80
+    assert config.gae_horizon == 5 and config.num_minibatches == 32 and config.num_epochs == 4
+    assert config.batch_size // config.num_minibatches == 2048 * 5  # Brax: 2048 unrolls of 5 per minibatch
+    assert config.squash_actions and not config.state_dependent_std and config.hidden == (32,) * 4
+    hp = config.hparams
+    assert (hp.discount, hp.reward_scaling, hp.action_entropy_coef, hp.clip_eps, hp.max_grad_norm) == \
+        (0.97, 10.0, 1e-2, 0.3, 0.0)
+    assert config_from_args(build_parser().parse_args(["--preset", "brax", "--algo", "dac"]), False).algo == "dac"
+
+
+def test_state_independent_std_is_one_learned_parameter_per_action():
+    config = TrainConfig(env="point_goals", algo="ppo", state_dependent_std=False, squash_actions=True)
+    agent = make_train(config).agent
+    params = agent.init(jax.random.PRNGKey(0))
+    np.testing.assert_allclose(params["params"]["std_param"], [1.0, 1.0])
+    raw, _ = agent.network.apply(params, jnp.ones((5, 4)))
+    np.testing.assert_allclose(agent.head.std(raw), np.log1p(np.e) + 1e-3, rtol=1e-6)  # softplus(1) + 1e-3
