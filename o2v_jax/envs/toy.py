@@ -51,7 +51,8 @@ class PointGoals(Env):
         # Dense progress towards the current goal, a bonus on arrival, then the other goal.
         reward = (before - after) + self._goal_bonus * reached.astype(jnp.float32)
         new_goal = jnp.where(reached, 1 - goal, goal)
-        metrics = {"goals_reached": state.metrics["goals_reached"] + reached.astype(jnp.float32)}
+        # Update, not replace: wrappers (Brax's trainer's among them) add their own metrics.
+        metrics = dict(state.metrics, goals_reached=state.metrics["goals_reached"] + reached.astype(jnp.float32))
         return state.replace(
             pipeline_state={"pos": new_pos, "goal": new_goal},
             obs=self._obs(new_pos, new_goal),

@@ -1,0 +1,216 @@
+"""Parity with Brax PPO: Brax's own trainer and our `--algo ppo --preset brax`, same env, same
+settings, same number of steps, same evaluation (128 episodes of the stochastic policy, Brax's
+default), one process.
+
+    python -m benchmarks.brax_parity                              # GPU: ant, 60M steps, 3 seeds
+    python -m benchmarks.brax_parity --env point_goals --steps 20480 --seeds 1 --num-envs 16 \
+        --batch-size 16 --num-minibatches 4 --unroll-length 4 --evals 4 --eval-envs 16 --episode-length 50 --out /tmp/p.json   # CPU smoke
+
+Writes OUT (default benchmarks/results/brax_parity.json) with every eval point of every seed,
+the device and package versions, and `summary` = {device, return_ratio_30M, return_ratio_60M,
+sps_ratio} (ours / Brax, medians over seeds), plus OUT.md (a table) and OUT.png (curves, when
+matplotlib is installed: `pip install -e '.[bench]'`).
+"""
+
+import argparse
+import importlib.metadata
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+
+def brax_settings(args) -> dict:
+    """Brax's published ant PPO settings (brax/training/learner), with the sizes of `args`."""
+    return dict(num_timesteps=args.steps, num_evals=args.evals + 1, reward_scaling=10.0, episode_length=args.episode_length,
+                normalize_observations=True, action_repeat=1, unroll_length=args.unroll_length,
+                num_minibatches=args.num_minibatches, num_updates_per_batch=4, discounting=0.97,
+                learning_rate=3e-4, entropy_cost=1e-2, num_envs=args.num_envs, batch_size=args.batch_size,
+                num_eval_envs=args.eval_envs)
+
+
+def our_config(args, seed: int):
+    from o2v_jax import presets
+
+    steps_per_env = args.batch_size * args.num_minibatches * args.unroll_length // args.num_envs
+    config = replace(presets.brax_ppo(args.env), num_envs=args.num_envs, unroll_length=steps_per_env,
+                     num_minibatches=args.num_minibatches, gae_horizon=args.unroll_length,
+                     episode_length=args.episode_length,
+                     total_steps=args.steps, seed=seed)
+    return replace(config, iterations_per_chunk=max(1, config.num_iterations // args.evals))
+
+
+def run_brax(args, seed: int) -> dict:
+    from benchmarks import brax_compat
+
+    brax_compat.install()
+    from brax.training.agents.ppo import train as brax_ppo
+
+    from o2v_jax.envs import make_env
+
+    curve, sps, t0 = [], [], time.perf_counter()
+
+    def progress(step, metrics):
+        if "eval/episode_reward" in metrics:
+            curve.append({"step": int(step), "eval_return": float(metrics["eval/episode_reward"]),
+                          "wall_s": round(time.perf_counter() - t0, 2)})
+        if "training/sps" in metrics:
+            sps.append(float(metrics["training/sps"]))
+
+    brax_ppo.train(environment=make_env(args.env), seed=seed, progress_fn=progress, **brax_settings(args))
+    # Brax's first two epochs include its (double) compile: steady SPS is from the third on.
+    steady = sps[2:] or sps[-1:]
+    return {"curve": curve, "sps_per_epoch": sps, "sps_steady": float(np.median(steady)),
+            "wall_s": round(time.perf_counter() - t0, 2)}
+
+
+def run_ours(args, seed: int) -> dict:
+    import jax
+
+    from o2v_jax.engine import make_train
+    from o2v_jax.evaluate import episode_rollout
+
+    config = our_config(args, seed)
+    trainer = make_train(config)
+    t0 = time.perf_counter()
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(seed))
+    chunk = jax.jit(trainer.train_chunk, donate_argnums=() if jax.default_backend() == "cpu" else (0,))
+    chunk = chunk.lower(state).compile()
+    compile_s = time.perf_counter() - t0
+    rollout = jax.jit(episode_rollout(trainer, args.eval_envs, deterministic=False))
+    eval_key = jax.random.PRNGKey(10_000 + seed)
+    steps_per_chunk = config.chunk_iterations * config.steps_per_iteration
+
+    def evaluate(step):
+        returns, _, _ = rollout(state.params, state.obs_stats, jax.random.fold_in(eval_key, step))
+        return {"step": step, "eval_return": float(np.mean(returns)), "wall_s": round(time.perf_counter() - t0, 2)}
+
+    curve, sps = [evaluate(0)], []
+    for c in range(config.num_chunks):
+        t = time.perf_counter()
+        state, metrics = chunk(state)
+        jax.block_until_ready(metrics)
+        sps.append(steps_per_chunk / (time.perf_counter() - t))
+        curve.append(evaluate((c + 1) * steps_per_chunk))
+    return {"curve": curve, "sps_per_epoch": sps, "sps_steady": float(np.median(sps[1:] or sps)),
+            "compile_s": round(compile_s, 2), "wall_s": round(time.perf_counter() - t0, 2)}
+
+
+def return_at(curve: list[dict], step: float) -> float:
+    """The eval return at `step`, linearly interpolated (the last point past the end)."""
+    steps = np.array([p["step"] for p in curve], float)
+    returns = np.array([p["eval_return"] for p in curve], float)
+    return float(np.interp(step, steps, returns))
+
+
+def summarize(results: dict, device: str, steps: int) -> dict:
+    def ratio(fn):
+        ours = np.median([fn(r) for r in results["ours"].values()])
+        brax = np.median([fn(r) for r in results["brax"].values()])
+        return float(ours / brax) if brax else None
+
+    at = lambda s: (lambda r: return_at(r["curve"], min(s, steps)))
+    return {"device": device, "return_ratio_30M": ratio(at(30e6)), "return_ratio_60M": ratio(at(60e6)),
+            "sps_ratio": ratio(lambda r: r["sps_steady"])}
+
+
+def write_report(record: dict, out: Path) -> None:
+    lines = [f"# Brax PPO parity: {record['env']}, {record['steps']:,} steps, {record['device']}", "",
+             "| trainer | seed | return @30M | return @60M | final return | steady SPS |", "|---|---|---|---|---|---|"]
+    for who in ("ours", "brax"):
+        for seed, r in record["results"][who].items():
+            c = r["curve"]
+            lines.append(f"| {who} | {seed} | {return_at(c, min(30e6, record['steps'])):.1f} | "
+                         f"{return_at(c, min(60e6, record['steps'])):.1f} | {c[-1]['eval_return']:.1f} | "
+                         f"{r['sps_steady']:,.0f} |")
+    s = record["summary"]
+    lines += ["", f"ours / Brax (medians over seeds): return at 30M {s['return_ratio_30M']:.3f}, at 60M "
+                  f"{s['return_ratio_60M']:.3f}, steady SPS {s['sps_ratio']:.3f}"]
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib missing: no plot (pip install -e '.[bench]')", file=sys.stderr)
+        return
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for who, color in (("ours", "tab:blue"), ("brax", "tab:orange")):
+        for i, r in enumerate(record["results"][who].values()):
+            ax.plot([p["step"] for p in r["curve"]], [p["eval_return"] for p in r["curve"]], color=color,
+                    alpha=0.8, label=f"{who} PPO" if i == 0 else None)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("eval return")
+    ax.set_title(f"{record['env']} on {record['device']}")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out.with_suffix(".png"), dpi=120)
+
+
+def versions() -> dict:
+    names = ("jax", "jaxlib", "flax", "optax", "brax", "mujoco", "mujoco-mjx", "o2v_jax")
+    out = {}
+    for n in names:
+        try:
+            out[n] = importlib.metadata.version(n)
+        except importlib.metadata.PackageNotFoundError:
+            out[n] = None
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.brax_parity", description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="ant")
+    p.add_argument("--steps", type=int, default=60_000_000)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--evals", type=int, default=10, help="eval points after the initial one")
+    p.add_argument("--num-envs", type=int, default=4096)
+    p.add_argument("--batch-size", type=int, default=2048, help="Brax's batch_size (unrolls per minibatch)")
+    p.add_argument("--num-minibatches", type=int, default=32)
+    p.add_argument("--unroll-length", type=int, default=5, help="Brax's unroll_length (our GAE horizon)")
+    p.add_argument("--eval-envs", type=int, default=128)
+    p.add_argument("--episode-length", type=int, default=1000)
+    p.add_argument("--only", choices=("ours", "brax"), default=None, help="run one trainer only")
+    p.add_argument("--out", default="benchmarks/results/brax_parity.json")
+    args = p.parse_args(argv)
+    if (args.batch_size * args.num_minibatches) % args.num_envs:
+        print("error: batch_size * num_minibatches must be a multiple of num_envs (Brax's rule)", file=sys.stderr)
+        return 2
+    from o2v_jax.config import ConfigError, validate
+
+    try:
+        validate(our_config(args, 0))
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    import jax
+
+    device = jax.devices()[0].device_kind
+    results = {"ours": {}, "brax": {}}
+    for seed in range(args.seeds):
+        for who, fn in (("ours", run_ours), ("brax", run_brax)):
+            if args.only not in (None, who):
+                continue
+            r = fn(args, seed)
+            results[who][f"seed_{seed}"] = r
+            print(f"{who} seed {seed}: final eval return {r['curve'][-1]['eval_return']:.1f}, "
+                  f"steady SPS {r['sps_steady']:,.0f}, wall {r['wall_s']:.0f}s", flush=True)
+    record = {"env": args.env, "steps": args.steps, "device": device, "versions": versions(),
+              "brax_settings": brax_settings(args), "results": results}
+    if results["ours"] and results["brax"]:
+        record["summary"] = summarize(results, device, args.steps)
+        print(json.dumps(record["summary"]))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=1))
+    if "summary" in record:
+        write_report(record, out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
