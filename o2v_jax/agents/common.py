@@ -1,6 +1,7 @@
 """Pieces the baseline agents share: MLPs (one, or K of them as one batched computation), the
 Gaussian action head, GAE targets of the two augmented MDPs, and option statistics."""
 
+import math
 from typing import Callable, NamedTuple
 
 import flax.linen as nn
@@ -9,6 +10,7 @@ import jax.numpy as jnp
 
 from o2v_jax import gae as gae_lib
 from o2v_jax import losses
+from o2v_jax.agents.init import orthogonal
 
 ACTIVATIONS: dict[str, Callable] = {"tanh": nn.tanh, "relu": nn.relu, "swish": nn.swish}
 MIN_STD = 1e-3
@@ -24,8 +26,8 @@ class MLP(nn.Module):
     def __call__(self, x):
         act = ACTIVATIONS[self.activation]
         for i, w in enumerate(self.widths):
-            x = act(nn.Dense(w, kernel_init=nn.initializers.orthogonal(jnp.sqrt(2.0)), name=f"hidden_{i}")(x))
-        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale), name="out")(x)
+            x = act(nn.Dense(w, kernel_init=orthogonal(math.sqrt(2.0)), name=f"hidden_{i}")(x))
+        return nn.Dense(self.out, kernel_init=orthogonal(self.out_scale), name="out")(x)
 
 
 def option_mlps(num_options: int, widths, out: int, activation: str, out_scale: float = 1.0) -> nn.Module:

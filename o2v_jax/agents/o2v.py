@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from o2v_jax import gae as gae_lib
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
+from o2v_jax.agents.init import orthogonal
 from o2v_jax.config import HParams, TrainConfig
 
 MIN_STD = 1e-3
@@ -38,7 +39,7 @@ class O2VNetwork(nn.Module):
 
     def setup(self):
         d, k = self.embed_dim, self.num_options
-        self.option_embeddings = self.param("option_embeddings", nn.initializers.orthogonal(), (k, d))
+        self.option_embeddings = self.param("option_embeddings", orthogonal(), (k, d))
         self.state_token = nn.Dense(d, name="state_token")
         self.state_norm = nn.LayerNorm(name="state_norm")
         self.attention = nn.MultiHeadDotProductAttention(
@@ -79,7 +80,12 @@ class O2VNetwork(nn.Module):
 
     def action_dist(self, obs, option):
         """Mean and std [B, A] of the Gaussian P(a_t | s_t, o_t)."""
-        x = jnp.concatenate([obs, self._embed(option, self.detach_embeddings)], axis=-1)
+        return self.decode(obs, self._embed(option, self.detach_embeddings))
+
+    def decode(self, obs, embedding):
+        """Mean and std [B, A] of the decoder given any embedding vectors [B, d] (used to probe
+        what each dimension of an option's embedding does)."""
+        x = jnp.concatenate([obs, embedding], axis=-1)
         act = {"tanh": nn.tanh, "relu": nn.relu, "swish": nn.swish}[self.activation]
         for layer in self.decoder:
             x = act(layer(x))
