@@ -13,8 +13,10 @@ from pathlib import Path
 import numpy as np
 
 
-def episode_rollout(trainer, episodes: int, deterministic: bool):
-    """rollout(params, obs_stats, key) -> per-episode return [N], length [N], option segments [N]."""
+def episode_rollout(trainer, episodes: int, deterministic: bool, record: bool = False):
+    """rollout(params, obs_stats, key) -> per-episode return [N], length [N], option segments [N]
+    and, with `record`, a trace of every step: option [T, N], alive [T, N] (1 while the episode
+    runs), raw obs [T, N, obs], action [T, N, act] and, for MJX tasks, qpos [T, N, nq]."""
     import jax
     import jax.numpy as jnp
     from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
@@ -46,10 +48,15 @@ def episode_rollout(trainer, episodes: int, deterministic: bool):
             carry = (nxt, agent.next_carry(agent_carry, extras, jnp.zeros((episodes,), jnp.float32)),
                      alive * (1.0 - nxt.done), ret + alive * nxt.reward, length + alive * config.action_repeat,
                      segments + alive * new_segment, option)
-            return carry, None
+            trace = None
+            if record:
+                trace = {"option": option, "alive": alive, "obs": env_state.obs, "action": jnp.clip(action, -1, 1)}
+                if hasattr(env_state.pipeline_state, "qpos"):
+                    trace["qpos"] = env_state.pipeline_state.qpos
+            return carry, trace
 
-        final, _ = jax.lax.scan(step, init, jax.random.split(k_act, num_steps))
-        return final[3], final[4], final[5]
+        final, trace = jax.lax.scan(step, init, jax.random.split(k_act, num_steps))
+        return (final[3], final[4], final[5], trace) if record else (final[3], final[4], final[5])
 
     return rollout
 
