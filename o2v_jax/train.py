@@ -8,9 +8,9 @@ import argparse
 import os
 import sys
 import time
-from dataclasses import fields, replace
+from dataclasses import replace
 
-from o2v_jax.config import ACTIVATIONS, UPDATE_MODES, ConfigError, HParams, TrainConfig, validate
+from o2v_jax.config import ACTIVATIONS, UPDATE_MODES, ConfigError, TrainConfig, validate
 
 # flag -> TrainConfig field (None: same name with dashes)
 _CONFIG_FLAGS = {

@@ -3,7 +3,6 @@ from dataclasses import replace
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from o2v_jax.config import HParams, TrainConfig
 from o2v_jax.engine import make_train

@@ -1,7 +1,6 @@
 """Orthogonal initialisation without LAPACK (see o2v_jax/agents/init.py for why)."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

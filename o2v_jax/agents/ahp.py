@@ -12,8 +12,8 @@ import jax.numpy as jnp
 
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
-from o2v_jax.agents.common import GaussianHead, option_rollout_metrics, take, two_mdp_targets
-from o2v_jax.agents.dac import OptionCarry, OptionCriticNetwork, option_network
+from o2v_jax.agents.common import GaussianHead, OptionCarry, call_and_return, take, two_mdp_targets
+from o2v_jax.agents.dac import OptionCriticAgent, OptionCriticNetwork, option_network
 from o2v_jax.agents.ppoc import arrival_value
 
 TINY = 1e-8
@@ -35,41 +35,18 @@ def augmented_value(beta, q, master_probs, prev_option, is_first):
 
 
 @dataclass(frozen=True)
-class AHPAgent:
+class AHPAgent(OptionCriticAgent):
     network: OptionCriticNetwork
     head: GaussianHead
     obs_size: int
     loss_groups: tuple[str, ...] = ("joint",)
 
-    @property
-    def num_options(self) -> int:
-        return self.network.num_options
-
-    def init(self, key):
-        return self.network.init(key, jnp.zeros((1, self.obs_size), jnp.float32))
-
-    def initial_carry(self, num_envs: int) -> OptionCarry:
-        return OptionCarry(prev_option=jnp.zeros((num_envs,), jnp.int32), is_first=jnp.ones((num_envs,), bool))
-
-    def carry_from_option(self, prev_option) -> OptionCarry:
-        prev_option = jnp.asarray(prev_option, jnp.int32)
-        return OptionCarry(prev_option=jnp.maximum(prev_option, 0), is_first=prev_option < 0)
-
-    def next_carry(self, carry, extras, episode_end) -> OptionCarry:
-        return OptionCarry(prev_option=extras["option"], is_first=episode_end > 0)
-
     def act(self, params, obs, carry: OptionCarry, key, deterministic: bool = False):
-        k_term, k_option, k_action = jax.random.split(key, 3)
+        k_option, k_action = jax.random.split(key)
         actors, beta, master_logits, q = self.network.apply(params, obs)
         beta_prev = take(beta, carry.prev_option)
-        if deterministic:
-            terminate, chosen = beta_prev > 0.5, jnp.argmax(master_logits, -1)
-        else:
-            terminate = jax.random.uniform(k_term, beta_prev.shape) < beta_prev
-            chosen = jax.random.categorical(k_option, master_logits)
-        terminate = (terminate | carry.is_first).astype(jnp.float32)
-        option = jnp.where(terminate > 0, chosen, carry.prev_option).astype(jnp.int32)
-        raw = jnp.take_along_axis(actors, option[:, None, None], axis=1)[:, 0]
+        terminate, option = call_and_return(beta_prev, master_logits, carry, k_option, deterministic)
+        raw = self.chosen_actor(actors, option)
         x, action, action_logp = self.head.sample(raw, k_action, deterministic)
         extras = {"option": option, "prev_option": carry.prev_option, "is_first": carry.is_first,
                   "terminate": terminate, "raw_action": x,
@@ -91,7 +68,7 @@ class AHPAgent:
     def loss_terms(self, params, batch: Minibatch, hparams, key):
         ex, tg = batch.extras, batch.targets
         actors, beta, master_logits, q = self.network.apply(params, batch.obs)
-        raw = jnp.take_along_axis(actors, ex["option"][:, None, None], axis=1)[:, 0]
+        raw = self.chosen_actor(actors, ex["option"])
         action_logp = self.head.log_prob(raw, ex["raw_action"])
         beta_prev = take(beta, ex["prev_option"])
         logp = joint_log_prob(beta_prev, master_logits, action_logp, ex["option"], ex["terminate"], ex["is_first"])
@@ -109,9 +86,6 @@ class AHPAgent:
                    "action_entropy": action_entropy, "termination_prob": jnp.mean(beta_prev),
                    "action_std": self.head.std(raw).mean()}
         return {"joint": loss}, metrics
-
-    def rollout_metrics(self, extras: dict) -> dict:
-        return option_rollout_metrics(extras, self.num_options)
 
 
 def make_ahp_agent(config, obs_size: int, action_size: int) -> AHPAgent:

@@ -106,6 +106,47 @@ def option_rollout_metrics(extras: dict, num_options: int) -> dict:
     return out
 
 
+class OptionCarry(NamedTuple):
+    prev_option: jax.Array  # [B] int32
+    is_first: jax.Array  # [B] bool, no o_{t-1} yet (episode start)
+
+
+class PreviousOptionCarry:
+    """The decision state every option agent carries: the previous option and whether the
+    episode has just begun. Mixed into agents with a `network` that has `num_options`."""
+
+    @property
+    def num_options(self) -> int:
+        return self.network.num_options
+
+    def initial_carry(self, num_envs: int) -> OptionCarry:
+        return OptionCarry(prev_option=jnp.zeros((num_envs,), jnp.int32), is_first=jnp.ones((num_envs,), bool))
+
+    def carry_from_option(self, prev_option) -> OptionCarry:
+        prev_option = jnp.asarray(prev_option, jnp.int32)
+        return OptionCarry(prev_option=jnp.maximum(prev_option, 0), is_first=prev_option < 0)
+
+    def next_carry(self, carry, extras: dict, episode_end) -> OptionCarry:
+        return OptionCarry(prev_option=extras["option"], is_first=episode_end > 0)
+
+    def rollout_metrics(self, extras: dict) -> dict:
+        return option_rollout_metrics(extras, self.num_options)
+
+
+def call_and_return(beta_prev, master_logits, carry: OptionCarry, key, deterministic: bool):
+    """Terminate o_prev with probability beta_prev [B] (always at an episode's start), then draw
+    from pi_O(.|s) = softmax(master_logits) [B, K]: (terminate [B] float, option [B] int32)."""
+    k_term, k_option = jax.random.split(key)
+    if deterministic:
+        terminate, chosen = beta_prev > 0.5, jnp.argmax(master_logits, -1)
+    else:
+        terminate = jax.random.uniform(k_term, beta_prev.shape) < beta_prev
+        chosen = jax.random.categorical(k_option, master_logits)
+    terminate = terminate | carry.is_first
+    option = jnp.where(terminate, chosen, carry.prev_option).astype(jnp.int32)
+    return terminate.astype(jnp.float32), option
+
+
 def take(values, index):
     """values [..., K], index [...] -> values[..., index]."""
     return jnp.take_along_axis(values, index[..., None], axis=-1)[..., 0]

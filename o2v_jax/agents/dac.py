@@ -8,22 +8,16 @@ against V_H(s, o_prev) = sum_o pi_H(o|s,o_prev) Q(s,o) and V_L = Q(s, o_t).
 """
 
 from dataclasses import dataclass
-from typing import NamedTuple
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
-from o2v_jax.agents.common import MLP, GaussianHead, option_mlps, option_rollout_metrics, take, two_mdp_targets
+from o2v_jax.agents.common import (MLP, GaussianHead, OptionCarry, PreviousOptionCarry, option_mlps, take,
+                                   two_mdp_targets)
 
 TINY = 1e-8  # keeps log pi_H finite where a probability is exactly 0
-
-
-class OptionCarry(NamedTuple):
-    prev_option: jax.Array  # [B] int32
-    is_first: jax.Array  # [B] bool
 
 
 class OptionCriticNetwork(nn.Module):
@@ -64,29 +58,23 @@ def option_network(config, action_size: int) -> OptionCriticNetwork:
                                critic_activation=config.critic_activation)
 
 
-@dataclass(frozen=True)
-class DACAgent:
-    network: OptionCriticNetwork
-    head: GaussianHead
-    obs_size: int
-    loss_groups: tuple[str, ...] = ("option", "action")
-
-    @property
-    def num_options(self) -> int:
-        return self.network.num_options
+class OptionCriticAgent(PreviousOptionCarry):
+    """What DAC, PPOC and AHP share: the network, its init and the previous-option carry."""
 
     def init(self, key):
         return self.network.init(key, jnp.zeros((1, self.obs_size), jnp.float32))
 
-    def initial_carry(self, num_envs: int) -> OptionCarry:
-        return OptionCarry(prev_option=jnp.zeros((num_envs,), jnp.int32), is_first=jnp.ones((num_envs,), bool))
+    def chosen_actor(self, actors, option):
+        """The raw head output [B, 2A] of each row's option from actors [B, K, 2A]."""
+        return jnp.take_along_axis(actors, option[:, None, None], axis=1)[:, 0]
 
-    def carry_from_option(self, prev_option) -> OptionCarry:
-        prev_option = jnp.asarray(prev_option, jnp.int32)
-        return OptionCarry(prev_option=jnp.maximum(prev_option, 0), is_first=prev_option < 0)
 
-    def next_carry(self, carry, extras, episode_end) -> OptionCarry:
-        return OptionCarry(prev_option=extras["option"], is_first=episode_end > 0)
+@dataclass(frozen=True)
+class DACAgent(OptionCriticAgent):
+    network: OptionCriticNetwork
+    head: GaussianHead
+    obs_size: int
+    loss_groups: tuple[str, ...] = ("option", "action")
 
     def _high(self, params, obs, prev_option, is_first):
         actors, beta, master_logits, q = self.network.apply(params, obs)
@@ -99,7 +87,7 @@ class DACAgent:
         log_probs = jnp.log(probs + TINY)
         option = (jnp.argmax(probs, -1) if deterministic else jax.random.categorical(k_option, log_probs))
         option = option.astype(jnp.int32)
-        raw = jnp.take_along_axis(actors, option[:, None, None], axis=1)[:, 0]
+        raw = self.chosen_actor(actors, option)
         x, action, action_logp = self.head.sample(raw, k_action, deterministic)
         extras = {"option": option, "prev_option": carry.prev_option, "is_first": carry.is_first,
                   "raw_action": x, "option_logp": take(log_probs, option), "action_logp": action_logp,
@@ -125,7 +113,7 @@ class DACAgent:
         v_high = jnp.sum(jax.lax.stop_gradient(probs) * q, -1)
         option_value_loss = 0.5 * jnp.mean(jnp.square(v_high - tg["option_ret"]))
 
-        raw = jnp.take_along_axis(actors, ex["option"][:, None, None], axis=1)[:, 0]
+        raw = self.chosen_actor(actors, ex["option"])
         action_logp = self.head.log_prob(raw, ex["raw_action"])
         action_pg, action_stats = losses.ppo_clip_objective(action_logp, ex["action_logp"], tg["action_adv"],
                                                             hparams.clip_eps)
@@ -142,9 +130,6 @@ class DACAgent:
                    "action_approx_kl": action_stats["approx_kl"], "action_clip_frac": action_stats["clip_frac"],
                    "action_std": self.head.std(raw).mean()}
         return terms, metrics
-
-    def rollout_metrics(self, extras: dict) -> dict:
-        return option_rollout_metrics(extras, self.num_options)
 
 
 def make_dac_agent(config, obs_size: int, action_size: int) -> DACAgent:

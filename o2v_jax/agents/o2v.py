@@ -8,7 +8,6 @@ from Vbar[s_{t+1}, o_t].
 """
 
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import flax.linen as nn
 import jax
@@ -17,6 +16,7 @@ import jax.numpy as jnp
 from o2v_jax import gae as gae_lib
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
+from o2v_jax.agents.common import OptionCarry, PreviousOptionCarry
 from o2v_jax.agents.init import orthogonal
 from o2v_jax.config import HParams, TrainConfig
 
@@ -108,28 +108,19 @@ def option_value(option_logits: jax.Array, q_values: jax.Array) -> jax.Array:
     return jnp.sum(jax.nn.softmax(option_logits, axis=-1) * q_values, axis=-1)
 
 
-class O2VCarry(NamedTuple):
-    prev_option: jax.Array  # [B] int32
-    is_first: jax.Array  # [B] bool, no o_{t-1} yet (episode start)
+O2VCarry = OptionCarry  # (previous option [B], episode-start flag [B])
 
 
 @dataclass(frozen=True)
-class O2VAgent:
+class O2VAgent(PreviousOptionCarry):
     network: O2VNetwork
     obs_size: int
     loss_groups: tuple[str, ...] = ("option", "action")
-
-    @property
-    def num_options(self) -> int:
-        return self.network.num_options
 
     def init(self, key):
         dummy_obs = jnp.zeros((1, self.obs_size), jnp.float32)
         zero = jnp.zeros((1,), jnp.int32)
         return self.network.init(key, dummy_obs, zero, jnp.zeros((1,), bool), zero)
-
-    def initial_carry(self, num_envs: int) -> O2VCarry:
-        return O2VCarry(prev_option=jnp.zeros((num_envs,), jnp.int32), is_first=jnp.ones((num_envs,), bool))
 
     def act(self, params, obs, carry: O2VCarry, key, deterministic: bool = False):
         net = self.network
@@ -150,13 +141,6 @@ class O2VAgent:
             "q_option": jnp.take_along_axis(q, option[:, None], axis=-1)[:, 0],
         }
         return action, extras
-
-    def carry_from_option(self, prev_option) -> O2VCarry:
-        prev_option = jnp.asarray(prev_option, jnp.int32)
-        return O2VCarry(prev_option=jnp.maximum(prev_option, 0), is_first=prev_option < 0)
-
-    def next_carry(self, carry: O2VCarry, extras: dict, episode_end) -> O2VCarry:
-        return O2VCarry(prev_option=extras["option"], is_first=episode_end > 0)
 
     def bootstrap_values(self, params, next_obs, extras):
         net = self.network
@@ -220,14 +204,6 @@ class O2VAgent:
             "action_std": std.mean(),
         }
         return terms, metrics
-
-    def rollout_metrics(self, extras: dict) -> dict:
-        option, prev, first = extras["option"], extras["prev_option"], extras["is_first"]
-        switches = jnp.sum((option != prev) & ~first) + jnp.sum(first)
-        usage = jnp.mean(jax.nn.one_hot(option, self.num_options), axis=tuple(range(option.ndim)))
-        out = {"option_duration": option.size / jnp.maximum(switches, 1)}
-        out.update({f"option_usage_{k}": usage[k] for k in range(self.num_options)})
-        return out
 
 
 def make_o2v_agent(config: TrainConfig, obs_size: int, action_size: int) -> O2VAgent:

@@ -17,8 +17,8 @@ import jax.numpy as jnp
 from o2v_jax import gae as gae_lib
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
-from o2v_jax.agents.common import GaussianHead, option_rollout_metrics, take
-from o2v_jax.agents.dac import OptionCarry, OptionCriticNetwork, option_network
+from o2v_jax.agents.common import GaussianHead, OptionCarry, call_and_return, take
+from o2v_jax.agents.dac import OptionCriticAgent, OptionCriticNetwork, option_network
 
 
 def arrival_value(beta: jax.Array, q: jax.Array, master_probs: jax.Array, option: jax.Array) -> jax.Array:
@@ -28,45 +28,22 @@ def arrival_value(beta: jax.Array, q: jax.Array, master_probs: jax.Array, option
 
 
 @dataclass(frozen=True)
-class PPOCAgent:
+class PPOCAgent(OptionCriticAgent):
     network: OptionCriticNetwork
     head: GaussianHead
     obs_size: int
     loss_groups: tuple[str, ...] = ("option", "action")
 
-    @property
-    def num_options(self) -> int:
-        return self.network.num_options
-
-    def init(self, key):
-        return self.network.init(key, jnp.zeros((1, self.obs_size), jnp.float32))
-
-    def initial_carry(self, num_envs: int) -> OptionCarry:
-        return OptionCarry(prev_option=jnp.zeros((num_envs,), jnp.int32), is_first=jnp.ones((num_envs,), bool))
-
-    def carry_from_option(self, prev_option) -> OptionCarry:
-        prev_option = jnp.asarray(prev_option, jnp.int32)
-        return OptionCarry(prev_option=jnp.maximum(prev_option, 0), is_first=prev_option < 0)
-
-    def next_carry(self, carry, extras, episode_end) -> OptionCarry:
-        return OptionCarry(prev_option=extras["option"], is_first=episode_end > 0)
-
     def act(self, params, obs, carry: OptionCarry, key, deterministic: bool = False):
-        k_term, k_option, k_action = jax.random.split(key, 3)
+        k_option, k_action = jax.random.split(key)
         actors, beta, master_logits, q = self.network.apply(params, obs)
-        beta_prev = take(beta, carry.prev_option)
-        if deterministic:
-            terminate, chosen = beta_prev > 0.5, jnp.argmax(master_logits, -1)
-        else:
-            terminate = jax.random.uniform(k_term, beta_prev.shape) < beta_prev
-            chosen = jax.random.categorical(k_option, master_logits)
-        terminate = terminate | carry.is_first
-        option = jnp.where(terminate, chosen, carry.prev_option).astype(jnp.int32)
-        raw = jnp.take_along_axis(actors, option[:, None, None], axis=1)[:, 0]
+        terminate, option = call_and_return(take(beta, carry.prev_option), master_logits, carry, k_option,
+                                            deterministic)
+        raw = self.chosen_actor(actors, option)
         x, action, action_logp = self.head.sample(raw, k_action, deterministic)
         master_probs = jax.nn.softmax(master_logits)
         extras = {"option": option, "prev_option": carry.prev_option, "is_first": carry.is_first,
-                  "terminate": terminate.astype(jnp.float32), "raw_action": x, "action_logp": action_logp,
+                  "terminate": terminate, "raw_action": x, "action_logp": action_logp,
                   "master_logp": losses.categorical_log_prob(master_logits, option),
                   "q_option": take(q, option), "v": jnp.sum(master_probs * q, -1)}
         return action, extras
@@ -99,7 +76,7 @@ class PPOCAgent:
         not_first = 1.0 - ex["is_first"].astype(jnp.float32)
         termination_loss = jnp.sum(beta_prev * term_adv * not_first) / jnp.maximum(jnp.sum(not_first), 1.0)
 
-        raw = jnp.take_along_axis(actors, ex["option"][:, None, None], axis=1)[:, 0]
+        raw = self.chosen_actor(actors, ex["option"])
         action_logp = self.head.log_prob(raw, ex["raw_action"])
         action_pg, action_stats = losses.ppo_clip_objective(action_logp, ex["action_logp"], tg["action_adv"],
                                                             hparams.clip_eps)
@@ -116,9 +93,6 @@ class PPOCAgent:
                    "action_approx_kl": action_stats["approx_kl"], "action_clip_frac": action_stats["clip_frac"],
                    "action_std": self.head.std(raw).mean()}
         return terms, metrics
-
-    def rollout_metrics(self, extras: dict) -> dict:
-        return option_rollout_metrics(extras, self.num_options)
 
 
 def make_ppoc_agent(config, obs_size: int, action_size: int) -> PPOCAgent:
