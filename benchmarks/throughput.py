@@ -1,0 +1,281 @@
+"""Throughput: raw MJX stepping vs Brax PPO vs our ppo / o2v / dac, one process, one device.
+
+    python -m benchmarks.throughput                      # the base comparison at 4096 envs (GPU)
+    python -m benchmarks.throughput --sweep envs options seeds
+    python -m benchmarks.throughput --cpu-sizes --sweep base envs options seeds   # small sizes for a CPU
+
+Every trainer row: compile time apart from run time (our chunk is compiled ahead of time; for
+Brax PPO compile is its first two epochs' excess over the steady rate), steady training SPS
+(median over chunks after the first), SPS over the whole measurement (init + compile + run),
+the compiled program's memory (XLA's memory analysis: arguments + outputs + temporaries) and
+the device's peak so far where the backend reports one. SPS counts env steps of all vmapped
+seeds together. Rows go to benchmarks/results/throughput-<device>.json (appended by name, so
+sweeps can run in separate calls) and a markdown table beside it; `--plot` draws SPS vs
+num_envs and SPS vs K.
+"""
+
+import argparse
+import json
+import re
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+GPU_SIZES = {"base_envs": 4096, "envs": (1024, 4096, 16384, 32768), "options": (2, 4, 8, 16, 32, 64),
+             "seeds": (1, 4, 16), "chunks": 6, "chunk_iterations": 4, "eval_envs": 128}
+CPU_SIZES = {"base_envs": 128, "envs": (32, 128, 512), "options": (2, 4, 16, 64), "seeds": (1, 4),
+             "chunks": 4, "chunk_iterations": 2, "eval_envs": 4}
+
+
+def device_info():
+    import jax
+
+    dev = jax.devices()[0]
+    return dev.device_kind, jax.__version__
+
+
+def peak_device_bytes():
+    import jax
+
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
+def program_bytes(compiled) -> int | None:
+    try:
+        m = compiled.memory_analysis()
+        return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+                   - m.alias_size_in_bytes)
+    except Exception:  # not every backend reports it
+        return None
+
+
+def row(name, algo, env, num_envs, num_options, num_seeds, compile_s, sps_steady, sps_overall, program_mem,
+        **extra) -> dict:
+    kind, version = device_info()
+    return {"name": name, "algo": algo, "env": env, "num_envs": num_envs, "num_options": num_options,
+            "num_seeds": num_seeds, "compile_s": round(compile_s, 2), "sps_steady": round(sps_steady, 1),
+            "sps_overall": round(sps_overall, 1), "peak_mem_bytes": program_mem,
+            "device_peak_bytes": peak_device_bytes(), "device": kind, "jax_version": version, **extra}
+
+
+def measure_env(env_name: str, num_envs: int, steps: int, random_actions: bool, repeats: int = 3) -> dict:
+    """Raw stepping of the training-wrapped env (auto-reset included), scanned, no learning."""
+    import jax
+    import jax.numpy as jnp
+
+    from o2v_jax.envs import make_env, wrap_for_training
+
+    base = make_env(env_name)
+    env = wrap_for_training(base, num_envs, 1000, 1)
+
+    def run(state, key):
+        def body(s, k):
+            a = (jax.random.uniform(k, (num_envs, base.action_size), minval=-1, maxval=1) if random_actions
+                 else jnp.zeros((num_envs, base.action_size)))
+            return env.step(s, a), None
+
+        state, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return state
+
+    t0 = time.perf_counter()
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    step = jax.jit(run)
+    compiled = step.lower(state, jax.random.PRNGKey(1)).compile()
+    compile_s = time.perf_counter() - t0
+    state = jax.block_until_ready(compiled(state, jax.random.PRNGKey(1)))
+    times = []
+    for i in range(repeats):
+        t = time.perf_counter()
+        state = jax.block_until_ready(compiled(state, jax.random.PRNGKey(2 + i)))
+        times.append(time.perf_counter() - t)
+    overall = (repeats + 1) * steps * num_envs / (time.perf_counter() - t0)
+    name = f"mjx_{'random' if random_actions else 'zero'}"
+    return row(name, "env", env_name, num_envs, 0, 1, compile_s, steps * num_envs / np.median(times), overall,
+               program_bytes(compiled), ms_per_batched_step=round(1e3 * np.median(times) / steps, 3))
+
+
+def measure_ours(algo: str, env_name: str, num_envs: int, num_options: int, num_seeds: int, sizes: dict) -> dict:
+    import jax
+
+    from o2v_jax import presets
+    from o2v_jax.engine import make_train
+    from o2v_jax.run import seed_keys
+
+    config = presets.preset(env_name, accelerator=True)  # Brax-scale settings whatever the device
+    unroll = config.unroll_length
+    config = replace(config, algo=algo, num_envs=num_envs, num_options=num_options, num_seeds=num_seeds,
+                     iterations_per_chunk=sizes["chunk_iterations"],
+                     total_steps=sizes["chunks"] * sizes["chunk_iterations"] * num_envs * unroll)
+    trainer = make_train(config)
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(jax.jit(jax.vmap(trainer.init))(seed_keys(config)))
+    t_init = time.perf_counter() - t0
+    donate = () if jax.default_backend() == "cpu" else (0,)
+    t1 = time.perf_counter()
+    compiled = jax.jit(jax.vmap(trainer.train_chunk), donate_argnums=donate).lower(state).compile()
+    compile_s = time.perf_counter() - t1
+    mem = program_bytes(compiled)
+    per_chunk = config.chunk_iterations * config.steps_per_iteration * num_seeds
+    times = []
+    for _ in range(config.num_chunks):
+        t = time.perf_counter()
+        state, metrics = compiled(state)
+        jax.block_until_ready(metrics)
+        times.append(time.perf_counter() - t)
+    overall = per_chunk * len(times) / (time.perf_counter() - t0)
+    return row(f"ours_{algo}", algo, env_name, num_envs, num_options if algo != "ppo" else 0, num_seeds, compile_s,
+               per_chunk / np.median(times[1:] or times), overall, mem, init_s=round(t_init, 2),
+               unroll_length=unroll, first_chunk_s=round(times[0], 3))
+
+
+def measure_brax(env_name: str, num_envs: int, sizes: dict) -> dict:
+    """Brax's own PPO with its ant settings; epochs = our chunks, no evals in between."""
+    from benchmarks import brax_compat
+
+    brax_compat.install()
+    from brax.training.agents.ppo import train as brax_ppo
+
+    from o2v_jax.envs import make_env
+
+    per_epoch = sizes["chunk_iterations"] * 2048 * 32 * 5 * num_envs // 4096
+    batch = max(1, 2048 * num_envs // 4096)
+    epochs = sizes["chunks"]
+    sps, stamps = [], []
+    t0 = time.perf_counter()
+
+    def progress(step, metrics):
+        stamps.append(time.perf_counter())
+        if "training/sps" in metrics:
+            sps.append(float(metrics["training/sps"]))
+
+    brax_ppo.train(environment=make_env(env_name), num_timesteps=per_epoch * epochs, num_evals=epochs + 1,
+                   reward_scaling=10.0, episode_length=1000, normalize_observations=True, unroll_length=5,
+                   num_minibatches=32, num_updates_per_batch=4, discounting=0.97, learning_rate=3e-4,
+                   entropy_cost=1e-2, num_envs=num_envs, batch_size=batch, num_eval_envs=sizes["eval_envs"],
+                   progress_fn=progress, seed=0)
+    wall = time.perf_counter() - t0
+    steady = float(np.median(sps[2:] or sps[-1:]))
+    steps_done = per_epoch * epochs
+    # What the first two epochs took beyond the steady rate: Brax's compile (twice, see README).
+    first_two = sum(per_epoch / s for s in sps[:2])
+    compile_s = max(0.0, first_two - 2 * per_epoch / steady)
+    return row("brax_ppo", "brax_ppo", env_name, num_envs, 0, 1, compile_s, steady, steps_done / wall, None,
+               sps_per_epoch=[round(s, 1) for s in sps])
+
+
+def run_sweeps(args, sizes, out_dir: Path) -> list[dict]:
+    env, base = args.env, sizes["base_envs"]
+    rows = []
+
+    def add(r):
+        print(json.dumps({k: r[k] for k in ("name", "num_envs", "num_options", "num_seeds", "compile_s",
+                                             "sps_steady", "sps_overall", "peak_mem_bytes")}), flush=True)
+        rows.append(r)
+        write([r], out_dir)  # row by row: a call cut off by its time limit keeps what it measured
+
+    steps = 8 * sizes["chunk_iterations"] * 5
+    if "base" in args.sweep:
+        add(measure_env(env, base, steps, random_actions=False))
+        add(measure_env(env, base, steps, random_actions=True))
+        if not args.no_brax:
+            add(measure_brax(env, base, sizes))
+        for algo in ("ppo", "o2v", "dac"):
+            add(measure_ours(algo, env, base, 4, 1, sizes))
+    if "envs" in args.sweep:
+        for n in sizes["envs"]:
+            add(measure_env(env, n, steps, random_actions=True))
+            add(measure_ours("o2v", env, n, 4, 1, sizes))
+    if "options" in args.sweep:
+        for k in sizes["options"]:
+            for algo in ("o2v", "dac"):
+                add(measure_ours(algo, env, base, k, 1, sizes))
+    if "seeds" in args.sweep:
+        for s in sizes["seeds"]:
+            add(measure_ours("o2v", env, base, 4, s, sizes))
+    return rows
+
+
+def key(r: dict) -> tuple:
+    return (r["name"], r["env"], r["num_envs"], r["num_options"], r["num_seeds"])
+
+
+def write(rows: list[dict], out_dir: Path) -> Path:
+    device = re.sub(r"[^A-Za-z0-9]+", "-", rows[0]["device"]).strip("-").lower()
+    path = out_dir / f"throughput-{device}.json"
+    old = json.loads(path.read_text()) if path.exists() else []
+    merged = {key(r): r for r in old}
+    merged.update({key(r): r for r in rows})
+    table = sorted(merged.values(), key=lambda r: (r["env"], r["name"], r["num_envs"], r["num_options"], r["num_seeds"]))
+    path.write_text(json.dumps(table, indent=1))
+    lines = ["| name | env | envs | K | seeds | compile s | steady SPS | overall SPS | program MB |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in table:
+        mem = "" if r["peak_mem_bytes"] is None else f"{r['peak_mem_bytes'] / 2**20:,.0f}"
+        lines.append(f"| {r['name']} | {r['env']} | {r['num_envs']} | {r['num_options']} | {r['num_seeds']} | "
+                     f"{r['compile_s']:.1f} | {r['sps_steady']:,.0f} | {r['sps_overall']:,.0f} | {mem} |")
+    path.with_suffix(".md").write_text(f"Device: {rows[0]['device']}, jax {rows[0]['jax_version']}\n\n"
+                                       + "\n".join(lines) + "\n")
+    return path
+
+
+def plot(path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = json.loads(path.read_text())
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    for name in ("mjx_random", "ours_o2v"):
+        pts = sorted((r["num_envs"], r["sps_steady"]) for r in rows if r["name"] == name and r["num_seeds"] == 1
+                     and r["num_options"] in (0, 4))
+        if pts:
+            a.plot(*zip(*pts), marker="o", label=name)
+    a.set(xscale="log", yscale="log", xlabel="num_envs", ylabel="steady env steps/s", title="SPS vs num_envs")
+    a.legend()
+    base = max((r["num_envs"] for r in rows if r["name"] == "ours_dac"), default=None)
+    for name in ("ours_o2v", "ours_dac"):
+        pts = sorted((r["num_options"], r["sps_steady"]) for r in rows if r["name"] == name
+                     and r["num_envs"] == base and r["num_seeds"] == 1)
+        if pts:
+            b.plot(*zip(*pts), marker="o", label=name)
+    b.set(xscale="log", xlabel="options K", ylabel="steady env steps/s", title=f"SPS vs K ({base} envs)")
+    b.legend()
+    fig.suptitle(rows[0]["device"])
+    fig.tight_layout()
+    fig.savefig(path.with_suffix(".png"), dpi=110)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.throughput", description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="ant")
+    p.add_argument("--sweep", nargs="+", choices=("base", "envs", "options", "seeds"), default=["base"])
+    p.add_argument("--cpu-sizes", action="store_true", help="small sizes a CPU measures in minutes")
+    p.add_argument("--no-brax", action="store_true", help="skip Brax's PPO")
+    p.add_argument("--plot", action="store_true", help="also draw the PNG (needs matplotlib)")
+    p.add_argument("--out-dir", default="benchmarks/results")
+    args = p.parse_args(argv)
+    from o2v_jax.envs import ENV_NAMES
+
+    if args.env not in ENV_NAMES:
+        print(f"error: unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}", file=sys.stderr)
+        return 2
+    import jax
+
+    sizes = CPU_SIZES if args.cpu_sizes or jax.default_backend() == "cpu" else GPU_SIZES
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = run_sweeps(args, sizes, out)
+    path = write(rows, out)
+    if args.plot:
+        plot(path)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
