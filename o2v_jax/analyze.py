@@ -106,8 +106,7 @@ def replay(run, episodes: int, deterministic: bool, seed: int = 0) -> dict:
     from o2v_jax.evaluate import episode_rollout
 
     rollout = jax.jit(episode_rollout(run.trainer, episodes, deterministic, record=True))
-    first = lambda tree: jax.tree.map(lambda x: x[0], tree)
-    returns, lengths, _, trace = rollout(first(run.state.params), first(run.state.obs_stats), jax.random.PRNGKey(seed))
+    returns, lengths, _, trace = rollout(*run.seed(0), jax.random.PRNGKey(seed))
     trace = jax.device_get(trace)
     trace["returns"], trace["lengths"] = np.asarray(returns), np.asarray(lengths)
     return trace
@@ -134,15 +133,11 @@ def perturbation(run, obs: np.ndarray, option: int, top: int = 4) -> dict:
     """Decoded action means when one dimension of option `option`'s embedding is shifted by
     each of OFFSETS at a fixed (normalised) state; the `top` dimensions that move the action
     most. Returns {"dims": [top], "means": [top, offsets, act]}."""
-    import jax
     import jax.numpy as jnp
 
-    from o2v_jax import normalizer
-
     net = run.trainer.agent.network
-    params = jax.tree.map(lambda x: x[0], run.state.params)
-    stats = jax.tree.map(lambda x: x[0], run.state.obs_stats)
-    x = normalizer.normalize(stats, jnp.asarray(obs)[None]) if run.config.normalize_observations else jnp.asarray(obs)[None]
+    params, stats = run.seed(0)
+    x = run.trainer.normalize(stats, jnp.asarray(obs)[None])
     table = params["params"]["option_embeddings"]
     d = table.shape[1]
     shifted = table[option][None, None, :] + jnp.asarray(OFFSETS, jnp.float32)[None, :, None] * jnp.eye(d)[:, None, :]
@@ -177,10 +172,8 @@ def pca(x: np.ndarray, k: int = 2) -> np.ndarray:
 
 
 def projections(run, trace: dict, out: Path) -> Path:
-    import jax
-
     plt = _plt()
-    table = np.asarray(jax.tree.map(lambda x: x[0], run.state.params)["params"]["option_embeddings"])
+    table = np.asarray(run.seed(0)[0]["params"]["option_embeddings"])
     alive = trace["alive"].reshape(-1) > 0
     states = trace["obs"].reshape(-1, trace["obs"].shape[-1])[alive]
     options = trace["option"].reshape(-1)[alive]

@@ -74,6 +74,14 @@ def available_steps(run_dir) -> list[int]:
                   and (p / "state").is_dir())
 
 
+def load_resumable_config(run_dir) -> TrainConfig:
+    """The config of a run directory that holds at least one checkpoint, or a CheckpointError."""
+    config = load_config(run_dir)
+    if not available_steps(run_dir):
+        raise CheckpointError(f"no checkpoint in {str(checkpoint_dir(run_dir))!r}")
+    return config
+
+
 def restore(run_dir, abstract_state, step: int | None = None):
     """(state, host record) of checkpoint `step` (default: the latest) of `run_dir`.
 

@@ -21,7 +21,6 @@ def episode_rollout(trainer, episodes: int, deterministic: bool, record: bool = 
     import jax.numpy as jnp
     from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 
-    from o2v_jax import normalizer
     from o2v_jax.envs import make_env
 
     config, agent = trainer.config, trainer.agent
@@ -38,9 +37,7 @@ def episode_rollout(trainer, episodes: int, deterministic: bool, record: bool = 
 
         def step(carry, k):
             env_state, agent_carry, alive, ret, length, segments, last_option = carry
-            obs = env_state.obs
-            if config.normalize_observations:
-                obs = normalizer.normalize(obs_stats, obs)
+            obs = trainer.normalize(obs_stats, env_state.obs)
             action, extras = agent.act(params, obs, agent_carry, k, deterministic)
             nxt = env.step(env_state, jnp.clip(action, -1.0, 1.0))
             option = extras.get("option", jnp.zeros((episodes,), jnp.int32))

@@ -7,7 +7,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from o2v_jax import checkpoint, normalizer
+from o2v_jax import checkpoint
 from o2v_jax.config import TrainConfig
 
 
@@ -17,6 +17,11 @@ class LoadedRun(NamedTuple):
     state: Any  # the checkpointed TrainState, leaves [num_seeds, ...]
     step: int  # env steps per seed at the checkpoint
 
+    def seed(self, index: int = 0):
+        """(params, obs_stats) of one of the run's vmapped seeds."""
+        pick = lambda tree: jax.tree.map(lambda x: x[index], tree)
+        return pick(self.state.params), pick(self.state.obs_stats)
+
 
 def load_run(run_dir, step: int | None = None) -> LoadedRun:
     """The run's config and its checkpoint at `step` (default: the latest); CheckpointError if
@@ -24,9 +29,7 @@ def load_run(run_dir, step: int | None = None) -> LoadedRun:
     from o2v_jax.engine import make_train
     from o2v_jax.run import seed_keys
 
-    config = checkpoint.load_config(run_dir)
-    if not checkpoint.available_steps(run_dir):
-        raise checkpoint.CheckpointError(f"no checkpoint in {str(checkpoint.checkpoint_dir(run_dir))!r}")
+    config = checkpoint.load_resumable_config(run_dir)
     trainer = make_train(config)
     abstract = jax.eval_shape(jax.vmap(trainer.init), seed_keys(config))
     state, host = checkpoint.restore(Path(run_dir), abstract, step)
@@ -35,14 +38,13 @@ def load_run(run_dir, step: int | None = None) -> LoadedRun:
 
 def make_policy(trainer, params, obs_stats, deterministic: bool) -> Callable:
     """policy(obs [B, obs] or [obs], prev_option [B] or [], key) -> (action, option); unjitted."""
-    agent, config = trainer.agent, trainer.config
+    agent = trainer.agent
 
     def policy(obs, prev_option, key):
         single = obs.ndim == 1
         obs = jnp.atleast_2d(jnp.asarray(obs, jnp.float32))
         prev_option = jnp.broadcast_to(jnp.asarray(prev_option, jnp.int32), obs.shape[:1])
-        if config.normalize_observations:
-            obs = normalizer.normalize(obs_stats, obs)
+        obs = trainer.normalize(obs_stats, obs)
         action, extras = agent.act(params, obs, agent.carry_from_option(prev_option), key, deterministic)
         option = extras.get("option", jnp.full(obs.shape[:1], -1, jnp.int32))
         action = jnp.clip(action, -1.0, 1.0)  # what the environment was given in training
@@ -63,5 +65,5 @@ def load_policy(run_dir, deterministic: bool = False, seed_index: int = 0, step:
     if not 0 <= seed_index < run.config.num_seeds:
         raise checkpoint.CheckpointError(f"seed_index {seed_index} out of range: the run has "
                                          f"{run.config.num_seeds} seed(s)")
-    pick = lambda tree: jax.tree.map(lambda x: x[seed_index], tree)
-    return jax.jit(make_policy(run.trainer, pick(run.state.params), pick(run.state.obs_stats), deterministic))
+    params, obs_stats = run.seed(seed_index)
+    return jax.jit(make_policy(run.trainer, params, obs_stats, deterministic))

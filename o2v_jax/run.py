@@ -7,6 +7,7 @@ import math
 import os
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -115,7 +116,8 @@ class _StopFlag:
 @contextlib.contextmanager
 def _catch_stop_signals():
     flag = _StopFlag()
-    if threading_is_main():
+    # signal.signal works only in the main thread (a notebook's worker thread keeps Python's handlers).
+    if threading.current_thread() is threading.main_thread():
         old = {s: signal.signal(s, flag.handler) for s in (signal.SIGINT, signal.SIGTERM)}
     else:
         old = {}
@@ -124,12 +126,6 @@ def _catch_stop_signals():
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-
-
-def threading_is_main() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
 
 
 def check_finite(metrics: dict, step: int) -> None:

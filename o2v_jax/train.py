@@ -124,9 +124,7 @@ def resume_config_from_args(args: argparse.Namespace) -> TrainConfig:
     run_dir = args.resume
     if args.out is not None and os.path.abspath(args.out) != os.path.abspath(run_dir):
         raise ConfigError("--out and --resume name different directories; a resumed run writes where it began")
-    config = checkpoint.load_config(run_dir)
-    if not checkpoint.available_steps(run_dir):
-        raise checkpoint.CheckpointError(f"no checkpoint in {str(checkpoint.checkpoint_dir(run_dir))!r}")
+    config = checkpoint.load_resumable_config(run_dir)
     changes, hp = _changes_from_args(args)
     for name, value in list(changes.items()) + [("hparams." + k, v) for k, v in hp.items()]:
         if name in RESUMABLE_CHANGES:

@@ -55,11 +55,9 @@ class PPOCAgent(OptionCriticAgent):
     def targets(self, rewards, terminations, episode_ends, extras, bootstrap, hparams, normalize: bool):
         est = gae_lib.gae(rewards, extras["q_option"], bootstrap, terminations, episode_ends, hparams.discount,
                           hparams.gae_lambda)
-        master_adv = extras["q_option"] - extras["v"]
-        if normalize:
-            return {"action_adv": gae_lib.normalize(est.advantages), "action_ret": est.returns,
-                    "master_adv": gae_lib.normalize(master_adv)}
-        return {"action_adv": est.advantages, "action_ret": est.returns, "master_adv": master_adv}
+        norm = gae_lib.normalize if normalize else (lambda x: x)
+        return {"action_adv": norm(est.advantages), "action_ret": est.returns,
+                "master_adv": norm(extras["q_option"] - extras["v"])}
 
     def loss_terms(self, params, batch: Minibatch, hparams, key):
         ex, tg = batch.extras, batch.targets
