@@ -162,6 +162,27 @@ def versions() -> dict:
     return out
 
 
+def load_earlier(out: Path, record: dict) -> dict | None:
+    """The finished runs of an earlier call with the same env, steps, device and settings, if any."""
+    if not out.exists():
+        return None
+    try:
+        old = json.loads(out.read_text())
+    except json.JSONDecodeError:
+        return None
+    same = all(old.get(k) == record[k] for k in ("env", "steps", "device", "brax_settings"))
+    return old.get("results") if same else None
+
+
+def save(record: dict, out: Path) -> None:
+    results = record["results"]
+    if results["ours"] and results["brax"]:
+        record["summary"] = summarize(results, record["device"], record["steps"])
+    out.write_text(json.dumps(record, indent=1))
+    if "summary" in record:
+        write_report(record, out)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.brax_parity", description=__doc__.splitlines()[0])
     p.add_argument("--env", default="ant")
@@ -190,25 +211,28 @@ def main(argv=None) -> int:
     import jax
 
     device = jax.devices()[0].device_kind
-    results = {"ours": {}, "brax": {}}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    record = {"env": args.env, "steps": args.steps, "device": device, "versions": versions(),
+              "brax_settings": brax_settings(args), "results": {"ours": {}, "brax": {}}}
+    earlier = load_earlier(out, record)
+    if earlier is not None:
+        record["results"] = earlier
+        done = [f"{who} {s}" for who in earlier for s in earlier[who]]
+        print(f"continuing {out}: already there: {', '.join(done) or 'nothing'}", flush=True)
+    results = record["results"]
     for seed in range(args.seeds):
         for who, fn in (("ours", run_ours), ("brax", run_brax)):
-            if args.only not in (None, who):
+            if args.only not in (None, who) or f"seed_{seed}" in results[who]:
                 continue
             r = fn(args, seed)
             results[who][f"seed_{seed}"] = r
             print(f"{who} seed {seed}: final eval return {r['curve'][-1]['eval_return']:.1f}, "
                   f"steady SPS {r['sps_steady']:,.0f}, wall {r['wall_s']:.0f}s", flush=True)
-    record = {"env": args.env, "steps": args.steps, "device": device, "versions": versions(),
-              "brax_settings": brax_settings(args), "results": results}
-    if results["ours"] and results["brax"]:
-        record["summary"] = summarize(results, device, args.steps)
-        print(json.dumps(record["summary"]))
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(record, indent=1))
+            save(record, out)  # after every run: a call cut off by its time limit keeps what it finished
+    save(record, out)
     if "summary" in record:
-        write_report(record, out)
+        print(json.dumps(record["summary"]))
     return 0
 
 
