@@ -43,9 +43,12 @@ def _to_flat(tree) -> dict:
 
 
 def save(manager: ocp.CheckpointManager, step: int, state, host: dict) -> None:
-    # A host copy first: on a GPU the device buffers are donated to the next chunk.
-    state = jax.device_get(state)
-    host = dict(host, leaves=[[p, list(np.shape(x)), str(np.asarray(x).dtype)]
+    """Every process of a multi-host run calls this: Orbax writes each process's shards and
+    only the primary process writes the metadata and the host record."""
+    if jax.process_count() == 1:
+        # A host copy first: on a GPU the device buffers are donated to the next chunk.
+        state = jax.device_get(state)
+    host = dict(host, leaves=[[p, list(np.shape(x)), str(x.dtype)]
                               for p, x in zip(leaf_paths(state), jax.tree.leaves(state))])
     manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_to_flat(state)),
                                                host=ocp.args.JsonSave(host)), force=True)
@@ -82,11 +85,12 @@ def load_resumable_config(run_dir) -> TrainConfig:
     return config
 
 
-def restore(run_dir, abstract_state, step: int | None = None):
+def restore(run_dir, abstract_state, step: int | None = None, shardings=None):
     """(state, host record) of checkpoint `step` (default: the latest) of `run_dir`.
 
     `abstract_state` gives the expected tree, shapes and dtypes (`jax.eval_shape` of the
     trainer's init), so a checkpoint of another env or network size is refused, not misread.
+    `shardings` (a tree like it of NamedSharding) places the arrays, across processes too.
     """
     steps = available_steps(run_dir)
     if not steps:
@@ -98,12 +102,20 @@ def restore(run_dir, abstract_state, step: int | None = None):
     try:
         host = manager.restore(step, args=ocp.args.Composite(host=ocp.args.JsonRestore()))["host"]
         _check_matches(host.get("leaves"), abstract_state)
-        abstract_flat = _to_flat(abstract_state)
+        if shardings is not None:
+            abstract_flat = _to_flat(jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
+                                                  abstract_state, shardings))
+        else:
+            abstract_flat = _to_flat(abstract_state)
         flat = manager.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract_flat)))["state"]
         leaves = [flat[f"{i:05d}"] if f"{i:05d}" in flat else np.zeros(a.shape, a.dtype)
                   for i, a in enumerate(jax.tree.leaves(abstract_state))]
         state = jax.tree.unflatten(jax.tree.structure(abstract_state), leaves)
+        if shardings is not None:
+            # Zero-size leaves were never stored; they are placed like the rest.
+            state = jax.tree.map(lambda x, s: x if isinstance(x, jax.Array) else jax.device_put(x, s),
+                                 state, shardings)
         host = {k: v for k, v in host.items() if k != "leaves"}
     except CheckpointError:
         raise
@@ -115,7 +127,7 @@ def restore(run_dir, abstract_state, step: int | None = None):
                               f"({type(err).__name__}: {first_line[:200]}){hint}") from None
     finally:
         manager.close()
-    return jax.device_put(state), host
+    return (jax.device_put(state) if shardings is None else state), host
 
 
 def _check_matches(saved_leaves, abstract_state) -> None:

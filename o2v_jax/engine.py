@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from o2v_jax import normalizer
+from o2v_jax import normalizer, sharding
 from o2v_jax.agents import make_agent
 from o2v_jax.agents.base import Minibatch
 from o2v_jax.config import HParams, TrainConfig, validate
@@ -80,6 +80,7 @@ class Trainer:
     optimizer: optax.GradientTransformation
     obs_size: int
     action_size: int
+    mesh: Any = None  # jax.sharding.Mesh to split envs and minibatches over (None: one device)
     trace_counts: collections.Counter = field(default_factory=collections.Counter, compare=False, hash=False)
 
     # ---- initial state --------------------------------------------------------------------
@@ -154,6 +155,8 @@ class Trainer:
         k_perm, k_mb = jax.random.split(key)
         perm = jax.random.permutation(k_perm, cfg.batch_size)
         shuffled = jax.tree.map(lambda x: x[perm].reshape((cfg.num_minibatches, -1) + x.shape[1:]), batch)
+        # Every device takes its share of every minibatch (a no-op on one device).
+        shuffled = sharding.constrain_batch(shuffled, self.mesh, axis=1)
         keys = jax.random.split(k_mb, cfg.num_minibatches)
         step = lambda c, xs: self.minibatch_step(groups, hparams, c, xs)
         return jax.lax.scan(step, carry, (shuffled, keys))
@@ -241,10 +244,12 @@ def make_optimizer() -> optax.GradientTransformation:
     return optax.scale_by_adam(eps=1e-5)
 
 
-def make_train(config: TrainConfig) -> Trainer:
+def make_train(config: TrainConfig, mesh=None) -> Trainer:
+    """`mesh`: a one-axis `jax.sharding.Mesh` (see `o2v_jax.sharding`) to split the envs and
+    every minibatch over; the state must then be placed with `sharding.state_shardings`."""
     validate(config)
     base_env = make_env(config.env)
     env = wrap_for_training(base_env, config.num_envs, config.episode_length, config.action_repeat)
     agent = make_agent(config, base_env.observation_size, base_env.action_size)
     return Trainer(config=config, env=env, agent=agent, optimizer=make_optimizer(),
-                   obs_size=base_env.observation_size, action_size=base_env.action_size)
+                   obs_size=base_env.observation_size, action_size=base_env.action_size, mesh=mesh)

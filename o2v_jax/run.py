@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from o2v_jax import checkpoint
+from o2v_jax import checkpoint, sharding
 from o2v_jax.config import ConfigError, TrainConfig, to_dict, validate
 
 # Metrics that are NaN by design when no episode finished inside a chunk.
@@ -42,14 +42,16 @@ def log_record(config: TrainConfig, step: int, wall: float, sps: float, metrics:
         with np.errstate(all="ignore"):
             record[name] = _jsonable(np.nanmean(value)) if np.isfinite(value).any() else None
     record["episode_return_per_seed"] = [_jsonable(v) for v in np.asarray(metrics["episode_return"]).reshape(-1)]
+    record["episode_count_per_seed"] = [int(v) for v in np.asarray(metrics["episode_count"]).reshape(-1)]
     return record
 
 
-def describe(config: TrainConfig) -> str:
+def describe(config: TrainConfig, num_devices: int = 1) -> str:
     hp = config.hparams
+    hosts = f" processes={jax.process_count()}" if jax.process_count() > 1 else ""
     return (
         f"o2v_jax: algo={config.algo} env={config.env} device={jax.devices()[0].device_kind} "
-        f"({jax.default_backend()})\n"
+        f"({jax.default_backend()}) devices={num_devices}{hosts}\n"
         f"  steps={config.steps_total:,} seeds={config.num_seeds} "
         f"num_envs={config.num_envs} unroll={config.unroll_length} batch={config.batch_size} "
         f"minibatch={config.minibatch_size} epochs={config.num_epochs} update={config.update_mode}\n"
@@ -80,6 +82,8 @@ class RunOptions:
     """Write TensorBoard event files beside metrics.jsonl."""
     wandb_project: str | None = None
     """Also log to this Weights & Biases project (needs `pip install wandb`)."""
+    devices: int = 0
+    """Devices to split the envs over (0: all; a multi-host run always uses all)."""
 
 
 class NonFiniteError(RuntimeError):
@@ -143,9 +147,12 @@ def check_finite(metrics: dict, step: int) -> None:
 class _Loggers:
     """metrics.jsonl (always), TensorBoard and W&B (when asked)."""
 
-    def __init__(self, out: Path, config: TrainConfig, options: RunOptions, keep_until_step: int | None):
+    def __init__(self, out: Path, config: TrainConfig, options: RunOptions, keep_until_step: int | None,
+                 write: bool = True):
         path = out / "metrics.jsonl"
-        if keep_until_step is not None and path.exists():
+        if not write:  # not process 0 of a multi-host run
+            path = Path(os.devnull)
+        elif keep_until_step is not None and path.exists():
             # Records past the checkpoint belong to chunks the resumed run does again.
             kept = [line for line in path.read_text().splitlines()
                     if line.strip() and json.loads(line)["step"] <= keep_until_step]
@@ -198,17 +205,21 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
 
     validate(config)
     check_options(options)
+    num_devices = sharding.check_devices(config, options.devices)
     out = Path(out_dir).absolute()
-    say = (lambda *a: None) if options.quiet else (lambda *a: print(*a, flush=True))
-    trainer = make_train(config)
+    main = sharding.is_main_process()  # only process 0 logs and writes files beside the checkpoints
+    say = (lambda *a: None) if options.quiet or not main else (lambda *a: print(*a, flush=True))
+    mesh = sharding.make_mesh(num_devices)
+    trainer = make_train(config, mesh=mesh)
     keys = seed_keys(config)
+    abstract = jax.eval_shape(jax.vmap(trainer.init), keys)
+    shardings = sharding.state_shardings(abstract, mesh, config.num_envs)
 
     host = {"step": 0, "chunk": 0, "wall_time_s": 0.0}
     t_start = time.perf_counter()
     if options.resume:
-        abstract = jax.eval_shape(jax.vmap(trainer.init), keys)
-        state, host = checkpoint.restore(out, abstract)  # a CheckpointError before any compile
-        say(describe(config))
+        state, host = checkpoint.restore(out, abstract, shardings=shardings)  # a CheckpointError before any compile
+        say(describe(config, num_devices))
         say(f"  resumed from step {host['step']:,} (chunk {host['chunk']})")
     else:
         out.mkdir(parents=True, exist_ok=True)
@@ -216,16 +227,19 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
             raise ConfigError(f"{str(out)!r} already holds checkpoints: pass --resume {out} or another --out")
         # The chunk size is written resolved, so a resume with more total_steps keeps it.
         resolved = replace(config, iterations_per_chunk=config.chunk_iterations)
-        (out / "config.json").write_text(json.dumps(to_dict(resolved), indent=2))
-        say(describe(config))
-        state = jax.jit(jax.vmap(trainer.init))(keys)
+        if main:
+            (out / "config.json").write_text(json.dumps(to_dict(resolved), indent=2))
+        say(describe(config, num_devices))
+        state = jax.jit(jax.vmap(trainer.init), out_shardings=shardings)(keys)
         jax.block_until_ready(state)
     t_init = time.perf_counter() - t_start
     # Ahead-of-time compile: timed apart, and a state whose types drifted is refused rather
     # than silently traced again.
     t0 = time.perf_counter()
     donate = () if jax.default_backend() == "cpu" else (0,)  # CPU cannot donate buffers
-    chunk = jax.jit(jax.vmap(trainer.train_chunk), donate_argnums=donate).lower(state).compile()
+    chunk = jax.jit(jax.vmap(trainer.train_chunk), in_shardings=(shardings,),
+                    out_shardings=(shardings, sharding.replicated(mesh)), donate_argnums=donate)
+    chunk = chunk.lower(state).compile()
     t_compile = time.perf_counter() - t0
     say(f"  init {t_init:.1f}s (includes its compile), train-chunk compile {t_compile:.1f}s")
 
@@ -236,9 +250,10 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
     else:
         checkpoint_chunks = max(1, config.num_chunks // 10)
     manager = checkpoint.make_manager(out, options.keep_checkpoints)
-    loggers = _Loggers(out, config, options, keep_until_step=host["step"] if options.resume else None)
+    loggers = _Loggers(out, config, options if main else replace(options, tensorboard=False, wandb_project=None),
+                       keep_until_step=host["step"] if options.resume else None, write=main)
     bar = None
-    if options.progress and not options.quiet:
+    if options.progress and not options.quiet and main:
         from tqdm import tqdm
 
         bar = tqdm(total=total, initial=host["step"], unit="step", unit_scale=True, dynamic_ncols=True,
@@ -254,7 +269,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
             for c in range(first_chunk, config.num_chunks):
                 t_chunk = time.perf_counter()
                 state, metrics = chunk(state)
-                metrics = jax.device_get(metrics)
+                metrics = sharding.to_host(metrics)
                 now = time.perf_counter()
                 step = (c + 1) * steps_per_chunk
                 sps = steps_per_chunk * config.num_seeds / (now - t_chunk)
@@ -285,18 +300,20 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
         manager.close()
     train_time = time.perf_counter() - t_train
     chunks_run = config.num_chunks - first_chunk
-    policy = {"params": state.params, "obs_stats": state.obs_stats}
-    (out / "params.msgpack").write_bytes(serialization.to_bytes(jax.device_get(policy)))
+    policy = sharding.to_host({"params": state.params, "obs_stats": state.obs_stats})
+    if main:
+        (out / "params.msgpack").write_bytes(serialization.to_bytes(policy))
     summary = {
         "env": config.env, "algo": config.algo, "device": jax.devices()[0].device_kind,
         "steps": total, "num_seeds": config.num_seeds, "resumed_from_step": first_chunk * steps_per_chunk,
         "wall_time_s": round(wall_before + time.perf_counter() - t_start, 2),
-        "init_s": round(t_init, 2), "compile_s": round(t_compile, 2), "train_s": round(train_time, 2),
+        "num_devices": num_devices, "num_processes": jax.process_count(), "init_s": round(t_init, 2), "compile_s": round(t_compile, 2), "train_s": round(train_time, 2),
         "sps_train": round(chunks_run * steps_per_chunk * config.num_seeds / max(train_time, 1e-9), 1),
         "final_episode_return": None if last_record is None else last_record["episode_return"],
         "final_episode_return_per_seed": None if last_record is None else last_record["episode_return_per_seed"],
         "jax_version": jax.__version__,
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if main:
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
     say(f"done: {json.dumps(summary)}")
     return summary

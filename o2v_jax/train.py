@@ -58,6 +58,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--keep-checkpoints", type=int, default=3, metavar="N", help="checkpoints kept (default 3)")
     g.add_argument("--no-tensorboard", action="store_true", help="no TensorBoard event files")
     g.add_argument("--wandb", metavar="PROJECT", default=None, help="also log to this Weights & Biases project")
+    d = p.add_argument_group("devices and hosts")
+    d.add_argument("--devices", type=int, default=0, metavar="N",
+                   help="split the envs over the first N devices (default 0: all)")
+    d.add_argument("--coordinator-address", default=None, metavar="HOST:PORT",
+                   help="multi-host: process 0's address (or JAX_COORDINATOR_ADDRESS)")
+    d.add_argument("--num-processes", type=int, default=None, help="multi-host: processes (or JAX_NUM_PROCESSES)")
+    d.add_argument("--process-id", type=int, default=None, help="multi-host: this process (or JAX_PROCESS_ID)")
     return p
 
 
@@ -144,12 +151,20 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     import jax
 
+    from o2v_jax import sharding
     from o2v_jax.run import NonFiniteError, RunInterrupted, RunOptions, check_options, train
 
+    try:  # before anything asks JAX about devices
+        distributed = sharding.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id)
+        if distributed and not (args.out or args.resume):
+            raise ConfigError("a multi-host run needs --out (every process must write to the same directory)")
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     accelerator = jax.default_backend() != "cpu"
     options = RunOptions(progress=not args.no_progress, checkpoint_every=args.checkpoint_every,
                          keep_checkpoints=args.keep_checkpoints, resume=args.resume is not None,
-                         tensorboard=not args.no_tensorboard, wandb_project=args.wandb)
+                         tensorboard=not args.no_tensorboard, wandb_project=args.wandb, devices=args.devices)
     try:
         config = resume_config_from_args(args) if args.resume else config_from_args(args, accelerator)
         check_options(options)
