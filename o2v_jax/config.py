@@ -94,6 +94,13 @@ class TrainConfig:
     """Base PRNG seed; seed i of a vmapped run uses fold_in(seed, i)."""
     num_seeds: int = 1
     """Independent seeds trained together under `jax.vmap`."""
+    transfer_env: str = ""
+    """Transfer: the task the run switches to after `transfer_at` steps ('' = no switch); params,
+    optimiser, normaliser and options carry over, the envs restart on the new task."""
+    transfer_at: int = 0
+    """Transfer: env steps per seed on the first task (rounded up to whole chunks)."""
+    freeze_embeddings_on_transfer: bool = False
+    """Transfer: stop updating `option_embeddings` after the switch (the authors tried both)."""
     hparams: HParams = field(default_factory=HParams)
     """Scalar hyperparameters (vmappable)."""
 
@@ -171,6 +178,13 @@ def validate(config: TrainConfig) -> None:
         raise ConfigError(f"unknown update_mode {config.update_mode!r}; valid: {', '.join(UPDATE_MODES)}")
     if not 0.0 <= config.dropout < 1.0:
         raise ConfigError(f"dropout must be in [0, 1), got {config.dropout}")
+    if config.transfer_env:
+        if config.transfer_env not in ENV_NAMES:
+            raise ConfigError(f"unknown transfer env {config.transfer_env!r}; valid: {', '.join(ENV_NAMES)}")
+        if not 0 < config.transfer_at < config.total_steps:
+            raise ConfigError(f"transfer_at ({config.transfer_at}) must be in (0, total_steps={config.total_steps})")
+    elif config.transfer_at or config.freeze_embeddings_on_transfer:
+        raise ConfigError("transfer_at and freeze_embeddings_on_transfer need a transfer_env")
     hp = config.hparams
     if not 0.0 < hp.discount <= 1.0 or not 0.0 <= hp.gae_lambda <= 1.0:
         raise ConfigError("discount must be in (0, 1] and gae_lambda in [0, 1]")

@@ -81,6 +81,7 @@ class Trainer:
     obs_size: int
     action_size: int
     mesh: Any = None  # jax.sharding.Mesh to split envs and minibatches over (None: one device)
+    frozen: tuple[str, ...] = ()  # parameter names whose updates are zeroed (e.g. option_embeddings)
     trace_counts: collections.Counter = field(default_factory=collections.Counter, compare=False, hash=False)
 
     # ---- initial state --------------------------------------------------------------------
@@ -147,6 +148,7 @@ class Trainer:
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
         grads, grad_norm = clip_by_global_norm(grads, hparams.max_grad_norm)
         updates, opt_state = self.optimizer.update(grads, opt_state, params)
+        updates = freeze(updates, self.frozen)
         params = optax.apply_updates(params, jax.tree.map(lambda u: -hparams.learning_rate * u, updates))
         return (params, opt_state), dict(metrics, loss=loss, grad_norm=grad_norm)
 
@@ -205,6 +207,15 @@ class Trainer:
         )
         return new_state, metrics
 
+    def switch_task(self, state: TrainState) -> TrainState:
+        """Carry a state trained on another task over to this trainer's task: everything learnt
+        stays (params, optimiser, normaliser, options); the envs and episodes start afresh."""
+        k_env, k_next = jax.random.split(state.key)
+        n = self.config.num_envs
+        return state.replace(
+            env_state=self.env.reset(k_env), agent_carry=self.agent.initial_carry(n),
+            episode=EpisodeStats(ret=jnp.zeros((n,), jnp.float32), length=jnp.zeros((n,), jnp.float32)), key=k_next)
+
     # ---- chunks and whole runs ------------------------------------------------------------
     def train_chunk(self, state: TrainState, num_iterations: int | None = None):
         """`num_iterations` (default: config.chunk_iterations) iterations; metrics summarised."""
@@ -221,6 +232,19 @@ class Trainer:
         state = self.init(key, hparams)
         chunk = lambda s, _: self.train_chunk(s)
         return jax.lax.scan(chunk, state, None, length=self.config.num_chunks)
+
+
+def freeze(updates, names: tuple[str, ...]):
+    """Zero the updates of every parameter whose path names one of `names` (after Adam, so
+    its momentum cannot move them either)."""
+    if not names:
+        return updates
+
+    def one(path, u):
+        keys = {str(getattr(k, "key", getattr(k, "name", k))) for k in path}
+        return jnp.zeros_like(u) if keys & set(names) else u
+
+    return jax.tree_util.tree_map_with_path(one, updates)
 
 
 SUM_KEYS = ("episode_return_sum", "episode_length_sum", "episode_count")
@@ -244,7 +268,7 @@ def make_optimizer() -> optax.GradientTransformation:
     return optax.scale_by_adam(eps=1e-5)
 
 
-def make_train(config: TrainConfig, mesh=None) -> Trainer:
+def make_train(config: TrainConfig, mesh=None, frozen: tuple[str, ...] = ()) -> Trainer:
     """`mesh`: a one-axis `jax.sharding.Mesh` (see `o2v_jax.sharding`) to split the envs and
     every minibatch over; the state must then be placed with `sharding.state_shardings`."""
     validate(config)
@@ -252,4 +276,5 @@ def make_train(config: TrainConfig, mesh=None) -> Trainer:
     env = wrap_for_training(base_env, config.num_envs, config.episode_length, config.action_repeat)
     agent = make_agent(config, base_env.observation_size, base_env.action_size)
     return Trainer(config=config, env=env, agent=agent, optimizer=make_optimizer(),
-                   obs_size=base_env.observation_size, action_size=base_env.action_size, mesh=mesh)
+                   obs_size=base_env.observation_size, action_size=base_env.action_size, mesh=mesh,
+                   frozen=tuple(frozen))

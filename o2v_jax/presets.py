@@ -82,10 +82,32 @@ def brax_ppo(env: str) -> TrainConfig:
 
 def preset(env: str, accelerator: bool) -> TrainConfig:
     """The default configuration for `env` on a CPU (accelerator=False) or a GPU."""
-    if env == "point_goals":
-        return point_goals(accelerator)
+    if env.startswith("point_goals"):
+        return replace(point_goals(accelerator), env=env)
     if not accelerator:
         return cpu_base(env)
     override = dict(_GPU_OVERRIDES.get(env, {}))
     hp = override.pop("hp", {})
     return _hp(replace(gpu_base(env), **override), **hp)
+
+
+# The authors' update (REFERENCE.md): 8192 samples per update, minibatch 64, 10 epochs per
+# loss (DAC: 5), gamma 0.99, lambda 0.95, clip 0.2, Adam 3e-4, gradient clip 0.5, separate
+# option and action passes, time limits terminal, 1M steps.
+_PAPER_EPOCHS = {"dac": 5}
+
+
+def paper(env: str, algo: str, num_envs: int = 256) -> TrainConfig:
+    """The paper's MuJoCo protocol in this engine. The authors ran 4 workers x 2048 steps; here
+    the same 8192 samples per update come from `num_envs` envs x 8192/num_envs steps, so a seed
+    takes 8192/num_envs sequential steps per update instead of 2048 (the GPU's latency sets the
+    run time, see experiments/README.md)."""
+    if 8192 % num_envs:
+        raise ValueError(f"num_envs must divide 8192, got {num_envs}")
+    return TrainConfig(
+        env=env, algo=algo, total_steps=1_000_000, num_envs=num_envs, unroll_length=8192 // num_envs,
+        num_epochs=_PAPER_EPOCHS.get(algo, 10), num_minibatches=8192 // 64, update_mode="alternating",
+        bootstrap_truncation=False, iterations_per_chunk=4,
+        hparams=HParams(discount=0.99, gae_lambda=0.95, clip_eps=0.2, learning_rate=3e-4, max_grad_norm=0.5,
+                        option_entropy_coef=0.01, action_entropy_coef=0.0),
+    )

@@ -58,6 +58,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--keep-checkpoints", type=int, default=3, metavar="N", help="checkpoints kept (default 3)")
     g.add_argument("--no-tensorboard", action="store_true", help="no TensorBoard event files")
     g.add_argument("--wandb", metavar="PROJECT", default=None, help="also log to this Weights & Biases project")
+    t = p.add_argument_group("transfer")
+    t.add_argument("--transfer", default=None, metavar="PAIR",
+                   help="one of the paper's DM Control pairs (cartpole, reacher, cheetah, fish, walker1, walker2): "
+                        "task 1 for --transfer-at steps (default 1M), then task 2 (default total 2M)")
+    t.add_argument("--transfer-env", default=None, metavar="ENV", help="switch to this env after --transfer-at steps")
+    t.add_argument("--transfer-at", type=int, default=None, metavar="STEPS", help="steps per seed on the first task")
+    t.add_argument("--freeze-embeddings", action="store_true", help="no option-embedding updates after the switch")
     d = p.add_argument_group("devices and hosts")
     d.add_argument("--devices", type=int, default=0, metavar="N",
                    help="split the envs over the first N devices (default 0: all)")
@@ -96,16 +103,35 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
         changes["bootstrap_truncation"] = False
     if args.no_normalize_observations:
         changes["normalize_observations"] = False
+    if args.transfer is not None:
+        from o2v_jax.envs.dmc import TRANSFER_PAIRS
+
+        if args.transfer not in TRANSFER_PAIRS:
+            raise ConfigError(f"unknown transfer pair {args.transfer!r}; valid: {', '.join(TRANSFER_PAIRS)}")
+        if args.env is not None or args.transfer_env is not None:
+            raise ConfigError("--transfer names both tasks: leave out --env and --transfer-env")
+        changes["env"], changes["transfer_env"] = TRANSFER_PAIRS[args.transfer]
+        changes.setdefault("total_steps", 2_000_000)
+        changes["transfer_at"] = 1_000_000
+    if args.transfer_env is not None:
+        changes["transfer_env"] = args.transfer_env  # switching halfway unless --transfer-at says otherwise
+    if args.transfer_at is not None:
+        changes["transfer_at"] = args.transfer_at
+    if args.freeze_embeddings:
+        changes["freeze_embeddings_on_transfer"] = True
     hp = {field: getattr(args, flag) for flag, field in _HPARAM_FLAGS.items() if getattr(args, flag) is not None}
     return changes, hp
 
 
 def config_from_args(args: argparse.Namespace, accelerator: bool) -> TrainConfig:
     from o2v_jax.envs import ENV_NAMES
+    from o2v_jax.envs.dmc import TRANSFER_PAIRS
+
+    TRANSFER_ENV = {k: v[0] for k, v in TRANSFER_PAIRS.items()}
     from o2v_jax import presets
     from o2v_jax.presets import preset
 
-    env = args.env or "ant"
+    env = args.env or (TRANSFER_ENV.get(args.transfer) if args.transfer else None) or "ant"
     if env not in ENV_NAMES:  # before the preset lookup, so the message lists the choices
         raise ConfigError(f"unknown env {env!r}; valid: {', '.join(ENV_NAMES)}")
     if args.preset == "brax":
@@ -116,6 +142,8 @@ def config_from_args(args: argparse.Namespace, accelerator: bool) -> TrainConfig
     config = replace(config, algo=args.algo or config.algo)
     changes, hp = _changes_from_args(args)
     config = replace(config, **changes, hparams=replace(config.hparams, **hp))
+    if config.transfer_env and not config.transfer_at:
+        config = replace(config, transfer_at=config.total_steps // 2)
     validate(config)
     return config
 

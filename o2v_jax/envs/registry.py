@@ -14,8 +14,9 @@ from brax.envs.base import Env
 
 warnings.filterwarnings("ignore", message="Brax System, piplines and environments are not actively")
 
+from o2v_jax.envs import dmc
 from o2v_jax.envs.swimmer import MjxSwimmer
-from o2v_jax.envs.toy import PointGoals
+from o2v_jax.envs.toy import PointGoals, VERTICAL_GOALS
 
 # Brax names of the paper's ten MuJoCo tasks, all on the MJX backend.
 BRAX_MJX = (
@@ -38,6 +39,10 @@ def _brax(name: str) -> Callable[..., Env]:
 _FACTORIES: dict[str, Callable[..., Env]] = {name: _brax(name) for name in BRAX_MJX}
 _FACTORIES["swimmer"] = lambda **kw: MjxSwimmer(**kw)
 _FACTORIES["point_goals"] = lambda **kw: PointGoals(**kw)
+# The same point mass with the goals above and below: a transfer target for tests.
+_FACTORIES["point_goals_vertical"] = lambda **kw: PointGoals(goals=VERTICAL_GOALS, **kw)
+for _name in dmc.TASKS:  # DM Control (MuJoCo Playground, the `dmc` extra), built on first use
+    _FACTORIES[_name] = (lambda n: lambda **kw: dmc.PlaygroundEnv(n, **kw))(_name)
 
 ENV_NAMES = tuple(sorted(_FACTORIES))
 

@@ -9,11 +9,13 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-GOALS = jnp.array([[-0.6, 0.0], [0.6, 0.0]], jnp.float32)
+GOALS = ((-0.6, 0.0), (0.6, 0.0))
+VERTICAL_GOALS = ((0.0, -0.6), (0.0, 0.6))
 
 
 class PointGoals(Env):
-    def __init__(self, speed: float = 0.1, goal_radius: float = 0.15, goal_bonus: float = 1.0):
+    def __init__(self, speed: float = 0.1, goal_radius: float = 0.15, goal_bonus: float = 1.0, goals=GOALS):
+        self._goals = jnp.asarray(goals, jnp.float32)
         self._speed = speed
         self._goal_radius = goal_radius
         self._goal_bonus = goal_bonus
@@ -45,8 +47,8 @@ class PointGoals(Env):
     def step(self, state: State, action: jax.Array) -> State:
         pos, goal = state.pipeline_state["pos"], state.pipeline_state["goal"]
         new_pos = jnp.clip(pos + self._speed * jnp.clip(action, -1.0, 1.0), -1.0, 1.0)
-        before = jnp.linalg.norm(pos - GOALS[goal])
-        after = jnp.linalg.norm(new_pos - GOALS[goal])
+        before = jnp.linalg.norm(pos - self._goals[goal])
+        after = jnp.linalg.norm(new_pos - self._goals[goal])
         reached = after < self._goal_radius
         # Dense progress towards the current goal, a bonus on arrival, then the other goal.
         reward = (before - after) + self._goal_bonus * reached.astype(jnp.float32)
