@@ -77,7 +77,7 @@ def test_point_goals_reward_does_what_it_says():
     away = env.step(s, jnp.array([-1.0, 0.0]))
     np.testing.assert_allclose(toward.reward, 0.1, atol=1e-6)  # progress 0.6 -> 0.5
     np.testing.assert_allclose(away.reward, -0.1, atol=1e-6)
-    near = s.replace(pipeline_state={"pos": GOALS[1] - jnp.array([0.2, 0.0]), "goal": jnp.array(1)})
+    near = s.replace(pipeline_state={"pos": jnp.asarray(GOALS[1]) - jnp.array([0.2, 0.0]), "goal": jnp.array(1)})
     arrive = env.step(near, jnp.array([1.0, 0.0]))
     np.testing.assert_allclose(arrive.reward, 0.1 + 1.0, atol=1e-6)
     assert int(arrive.pipeline_state["goal"]) == 0  # the other goal is next
