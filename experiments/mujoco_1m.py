@@ -1,0 +1,297 @@
+"""The paper's MuJoCo protocol on MJX: O2V vs PPO vs DAC vs PPOC vs AHP, 1M steps, seeds vmapped.
+
+    python -m experiments.mujoco_1m                                 # first batch (configs/mujoco_1m.json)
+    python -m experiments.mujoco_1m --tasks reacher --algos o2v ppo --seeds 10
+    python -m experiments.mujoco_1m --params-only                   # parameter counts, no training
+    python -m experiments.mujoco_1m --report                        # tables + plots from the JSON
+
+One process per call; each (task, algo) pair trains all its seeds in one jitted, vmapped run
+(`o2v_jax.presets.paper`), then a deterministic evaluation. Results go to
+experiments/results/mujoco_1m.json after every pair, so a call cut off by a time limit keeps
+what it finished and the next call continues (pairs already there with the same protocol and
+device are skipped). The report (experiments/README.md section between the RESULTS markers,
+and PNG learning curves) is rebuilt from the JSON.
+
+Final return (per seed): the mean return of the training episodes that finished in the last
+10% of the steps. The authors averaged their last 20 episodes; with hundreds of parallel envs
+whose episodes end together, "the last 20" would be 20 arbitrary envs of one step, so the
+window is in steps instead (hundreds of episodes per seed).
+"""
+
+import argparse
+import functools
+import json
+import math
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).parent
+PROTOCOL = json.loads((HERE / "configs" / "mujoco_1m.json").read_text())
+RESULTS = HERE / "results" / "mujoco_1m.json"
+
+# REFERENCE.md: the authors' final returns (gym MuJoCo v2, 1M steps, mean over ~10 runs).
+AUTHORS = {
+    "halfcheetah": {"o2v": 3448.7, "ppo": 2858.4, "dac": 1828.0, "ahp": 1696.8, "ppoc": 1438.5},
+    "swimmer": {"o2v": 107.8, "ppo": 75.9, "dac": 85.1, "ahp": 86.7, "ppoc": 43.7},
+    "humanoidstandup": {"o2v": 91490.8, "ppo": 84796.0, "dac": 38975.1, "ahp": 38692.3, "ppoc": 39843.0},
+    "reacher": {"o2v": -6.5, "ppo": -5.5, "dac": -8.1, "ahp": -7.4, "ppoc": -10.0},
+    "walker2d": {"o2v": 1849.9, "ppo": 2278.1, "dac": 1961.5, "ahp": 1495.0, "ppoc": 758.3},
+    "hopper": {"o2v": 1957.5, "ppo": 1690.8, "dac": 1705.6, "ahp": 1978.1, "ppoc": 1315.4},
+    "inverted_pendulum": {"o2v": 907.8, "ppo": 943.6, "dac": 945.6, "ahp": 936.4, "ppoc": 936.4},
+    "inverted_double_pendulum": {"o2v": 6906.9, "ppo": 7170.8, "dac": 5903.7, "ahp": 7210.1, "ppoc": 7140.9},
+    "ant": {"o2v": 911.9, "ppo": 1666.8, "dac": 988.9, "ahp": 1371.9, "ppoc": 423.9},
+    "humanoid": {"o2v": 509.3, "ppo": 638.6, "dac": 478.8, "ahp": 549.6, "ppoc": 480.8},
+}
+ALGOS = ("o2v", "ppo", "dac", "ppoc", "ahp")
+
+
+@functools.lru_cache(maxsize=None)
+def _env_sizes(task: str) -> tuple[int, int]:
+    from o2v_jax.envs import make_env
+
+    env = make_env(task)  # building an MJX model takes seconds: once per task
+    return env.observation_size, env.action_size
+
+
+def count_params(config) -> int:
+    import jax
+
+    from o2v_jax.agents import make_agent
+
+    agent = make_agent(config, *_env_sizes(config.env))
+    shapes = jax.eval_shape(agent.init, jax.random.PRNGKey(0))
+    return int(sum(math.prod(x.shape) for x in jax.tree.leaves(shapes)))
+
+
+def final_returns(records: list[dict], total_steps: int, window: float) -> list[float | None]:
+    """Per seed: the episode-count-weighted mean return of the log points in the last `window`
+    of the run (widened back to the last log point with finished episodes if it has none)."""
+    num_seeds = len(records[-1]["episode_return_per_seed"])
+    out = []
+    for s in range(num_seeds):
+        pts = [(r["step"], r["episode_return_per_seed"][s], r["episode_count_per_seed"][s]) for r in records
+               if r["episode_return_per_seed"][s] is not None and r["episode_count_per_seed"][s] > 0]
+        recent = [p for p in pts if p[0] > (1 - window) * total_steps] or pts[-1:]
+        count = sum(p[2] for p in recent)
+        out.append(sum(p[1] * p[2] for p in recent) / count if count else None)
+    return out
+
+
+def steps_to_fraction(curve_steps, curve_returns, final: float, first: float, fraction: float = 0.9):
+    """First logged step at which the return has covered `fraction` of the way from the first
+    logged return to the final return (None if never)."""
+    target = first + fraction * (final - first)
+    for step, ret in zip(curve_steps, curve_returns):
+        if ret is not None and (ret >= target if final >= first else ret <= target):
+            return int(step)
+    return None
+
+
+def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
+    import jax
+
+    from o2v_jax import presets
+    from o2v_jax.evaluate import evaluate
+    from o2v_jax.run import RunOptions, train
+
+    config = replace(presets.paper(task, algo, args.num_envs), num_seeds=args.seeds, total_steps=args.steps)
+    out = runs_dir / f"{task}-{algo}"
+    if out.exists():
+        import shutil
+
+        shutil.rmtree(out)
+    t0 = time.perf_counter()
+    summary = train(config, out, RunOptions(progress=False, quiet=True, tensorboard=False, checkpoint_every=0,
+                                            keep_checkpoints=1))
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    finals = final_returns(records, config.steps_total, PROTOCOL["final_window"])
+    ev = evaluate(out, episodes=args.eval_episodes, deterministic=True, write=True)
+    steps = [r["step"] for r in records]
+    per_seed_curves = [[r["episode_return_per_seed"][s] for r in records] for s in range(args.seeds)]
+    to90 = []
+    for s, curve in enumerate(per_seed_curves):
+        valid = [c for c in curve if c is not None]
+        to90.append(None if not valid or finals[s] is None else steps_to_fraction(steps, curve, finals[s], valid[0]))
+    return {
+        "task": task, "algo": algo, "seeds": args.seeds, "steps": config.steps_total, "num_envs": config.num_envs,
+        "unroll_length": config.unroll_length, "device": jax.devices()[0].device_kind,
+        "final_return": finals, "eval_return": ev["mean_return_per_seed"], "steps_to_90pct": to90,
+        "curve": {"step": steps, "return_per_seed": per_seed_curves},
+        "params": count_params(config), "wall_s": round(time.perf_counter() - t0, 1),
+        "compile_s": summary["compile_s"], "sps_train": summary["sps_train"],
+    }
+
+
+def mean_se(values) -> dict:
+    v = np.array([x for x in values if x is not None], float)
+    if v.size == 0:
+        return {"mean": None, "se": None, "std": None, "n": 0}
+    se = float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else None
+    std = float(v.std(ddof=1)) if v.size > 1 else None
+    return {"mean": float(v.mean()), "se": se, "std": std, "n": int(v.size)}
+
+
+def summarize(pairs: dict) -> dict:
+    summary = {}
+    for r in pairs.values():
+        s = mean_se(r["final_return"])
+        s["eval_mean"] = mean_se(r["eval_return"])["mean"]
+        steps90 = [x for x in r["steps_to_90pct"] if x is not None]
+        s["median_steps_to_90pct"] = float(np.median(steps90)) if steps90 else None
+        s["params"] = r["params"]
+        summary.setdefault(r["task"], {})[r["algo"]] = s
+    return summary
+
+
+def load(path: Path) -> dict:
+    if path.exists():
+        return json.loads(path.read_text())
+    return {"protocol": PROTOCOL, "pairs": {}, "param_counts": {}}
+
+
+def save(record: dict, path: Path) -> None:
+    record["summary"] = summarize(record["pairs"])
+    devices = sorted({r["device"] for r in record["pairs"].values()})
+    record["device"] = ", ".join(devices) if devices else None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(record, indent=1))
+
+
+def fmt(x, digits=1):
+    return "—" if x is None else f"{x:,.{digits}f}"
+
+
+def report(record: dict, readme: Path, plots_dir: Path) -> None:
+    summary = record.get("summary", {})
+    lines = [f"Device: {record.get('device')}; {PROTOCOL['steps']:,} steps per seed. Final return = mean "
+             "training-episode return over the last 10% of steps, mean ± s.e. over seeds (n).", "",
+             "| task | " + " | ".join(ALGOS) + " | O2V/PPO here | O2V/PPO authors |",
+             "|---|" + "---|" * (len(ALGOS) + 2)]
+    for task in AUTHORS:
+        if task not in summary:
+            continue
+        row = summary[task]
+        cells = []
+        for algo in ALGOS:
+            s = row.get(algo)
+            cells.append("" if s is None else f"{fmt(s['mean'])} ± {fmt(s['se'])} ({s['n']})")
+        here = (row["o2v"]["mean"] / row["ppo"]["mean"]) if "o2v" in row and "ppo" in row and row["ppo"]["mean"] else None
+        authors = AUTHORS[task]["o2v"] / AUTHORS[task]["ppo"]
+        lines.append(f"| {task} | " + " | ".join(cells) + f" | {fmt(here, 2)} | {authors:.2f} |")
+    counts = record.get("param_counts", {})
+    if counts:
+        lines += ["", "Parameters per agent (this engine's networks, the paper's sizes: K=4, d=40, 64-64):", "",
+                  "| task | " + " | ".join(ALGOS) + " | O2V / mean of baselines |", "|---|" + "---|" * (len(ALGOS) + 1)]
+        for task, c in counts.items():
+            base = [c[a] for a in ALGOS if a != "o2v" and a in c]
+            ratio = c["o2v"] / np.mean(base) if base and "o2v" in c else None
+            lines.append(f"| {task} | " + " | ".join(f"{c.get(a, 0):,}" for a in ALGOS) + f" | {fmt(ratio, 3)} |")
+    text = "\n".join(lines)
+    start, end = "<!-- RESULTS:mujoco_1m -->", "<!-- /RESULTS:mujoco_1m -->"
+    old = readme.read_text() if readme.exists() else f"{start}\n{end}\n"
+    if start not in old:
+        old += f"\n{start}\n{end}\n"
+    head, rest = old.split(start, 1)
+    tail = rest.split(end, 1)[1]
+    readme.write_text(f"{head}{start}\n{text}\n{end}{tail}")
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    tasks = sorted({r["task"] for r in record["pairs"].values()})
+    if not tasks:
+        return
+    cols = min(5, len(tasks))
+    rows = -(-len(tasks) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.6 * rows), squeeze=False)
+    for ax, task in zip(axes.flat, tasks):
+        for algo in ALGOS:
+            r = record["pairs"].get(f"{task}/{algo}")
+            if r is None:
+                continue
+            curves = np.array([[np.nan if v is None else v for v in c] for c in r["curve"]["return_per_seed"]])
+            with np.errstate(all="ignore"):
+                mean = np.nanmean(curves, axis=0)
+            ax.plot(r["curve"]["step"], mean, label=algo)
+        ax.set_title(task, fontsize=9)
+        ax.tick_params(labelsize=7)
+    axes.flat[0].legend(fontsize=7)
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    fig.tight_layout()
+    plots_dir.mkdir(parents=True, exist_ok=True)
+    fig.savefig(plots_dir / "mujoco_1m_curves.png", dpi=100)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.mujoco_1m", description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", nargs="+", default=PROTOCOL["tasks_first"])
+    p.add_argument("--algos", nargs="+", default=PROTOCOL["algos_first"])
+    p.add_argument("--seeds", type=int, default=PROTOCOL["seeds"])
+    p.add_argument("--steps", type=int, default=PROTOCOL["steps"])
+    p.add_argument("--num-envs", type=int, default=None, help="envs per seed (default: 256 on a GPU, 64 on a CPU)")
+    p.add_argument("--eval-episodes", type=int, default=PROTOCOL["eval_episodes"])
+    p.add_argument("--out", default=str(RESULTS))
+    p.add_argument("--runs-dir", default="runs/mujoco_1m")
+    p.add_argument("--params-only", action="store_true", help="record parameter counts of every task x algo")
+    p.add_argument("--report", action="store_true", help="only rebuild the README table and plots")
+    args = p.parse_args(argv)
+    from o2v_jax.agents import AGENT_NAMES
+    from o2v_jax.envs import ENV_NAMES
+
+    bad = [t for t in args.tasks if t not in ENV_NAMES] + [a for a in args.algos if a not in AGENT_NAMES]
+    if bad:
+        print(f"error: unknown task/algo {bad}; tasks: {', '.join(ENV_NAMES)}; algos: {', '.join(AGENT_NAMES)}",
+              file=sys.stderr)
+        return 2
+    import jax
+
+    if args.num_envs is None:
+        args.num_envs = PROTOCOL["num_envs_cpu"] if jax.default_backend() == "cpu" else PROTOCOL["num_envs_gpu"]
+    if 8192 % args.num_envs:
+        print(f"error: --num-envs must divide 8192 (the paper's samples per update), got {args.num_envs}",
+              file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    record = load(out)
+    readme, plots = HERE / "README.md", HERE / "results"
+    if args.report:
+        report(record, readme, plots)
+        return 0
+    from o2v_jax import presets
+
+    if args.params_only:
+        for task in args.tasks:
+            record["param_counts"][task] = {a: count_params(presets.paper(task, a, args.num_envs)) for a in args.algos}
+            print(task, record["param_counts"][task], flush=True)
+        save(record, out)
+        report(record, readme, plots)
+        return 0
+    device = jax.devices()[0].device_kind
+    for task in args.tasks:
+        for algo in args.algos:
+            key = f"{task}/{algo}"
+            old = record["pairs"].get(key)
+            if old and old["device"] == device and old["seeds"] == args.seeds and old["steps"] >= args.steps:
+                print(f"{key}: already in {out}, skipped", flush=True)
+                continue
+            r = run_pair(task, algo, args, Path(args.runs_dir))
+            record["pairs"][key] = r
+            s = mean_se(r["final_return"])
+            print(f"{key}: final {fmt(s['mean'])} ± {fmt(s['se'])} (n={s['n']}), eval "
+                  f"{fmt(mean_se(r['eval_return'])['mean'])}, {r['wall_s']:.0f}s ({r['sps_train']:,.0f} SPS)",
+                  flush=True)
+            save(record, out)
+    report(record, readme, plots)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
