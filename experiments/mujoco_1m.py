@@ -51,10 +51,10 @@ ALGOS = ("o2v", "ppo", "dac", "ppoc", "ahp")
 
 @functools.lru_cache(maxsize=None)
 def _env_sizes(task: str) -> tuple[int, int]:
-    from o2v_jax.envs import make_env
+    from o2v_jax.envs import make_env, observation_size
 
-    env = make_env(task)  # building an MJX model takes seconds: once per task
-    return env.observation_size, env.action_size
+    env = make_env(task)  # building an MJX model takes a second: once per task
+    return observation_size(env), env.action_size
 
 
 def count_params(config) -> int:

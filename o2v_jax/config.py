@@ -183,6 +183,10 @@ def validate(config: TrainConfig) -> None:
             raise ConfigError(f"unknown transfer env {config.transfer_env!r}; valid: {', '.join(ENV_NAMES)}")
         if not 0 < config.transfer_at < config.total_steps:
             raise ConfigError(f"transfer_at ({config.transfer_at}) must be in (0, total_steps={config.total_steps})")
+        per_chunk = config.chunk_iterations * config.steps_per_iteration
+        if -(-config.transfer_at // per_chunk) >= config.num_chunks:
+            raise ConfigError(f"transfer_at ({config.transfer_at}) rounds up to whole chunks of {per_chunk} steps "
+                              f"and reaches the end of the run: lower --iterations-per-chunk or --transfer-at")
     elif config.transfer_at or config.freeze_embeddings_on_transfer:
         raise ConfigError("transfer_at and freeze_embeddings_on_transfer need a transfer_env")
     hp = config.hparams

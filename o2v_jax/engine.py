@@ -17,7 +17,7 @@ from o2v_jax import normalizer, sharding
 from o2v_jax.agents import make_agent
 from o2v_jax.agents.base import Minibatch
 from o2v_jax.config import HParams, TrainConfig, validate
-from o2v_jax.envs import make_env, wrap_for_training
+from o2v_jax.envs import make_env, observation_size, wrap_for_training
 
 
 class EpisodeStats(NamedTuple):
@@ -274,7 +274,8 @@ def make_train(config: TrainConfig, mesh=None, frozen: tuple[str, ...] = ()) -> 
     validate(config)
     base_env = make_env(config.env)
     env = wrap_for_training(base_env, config.num_envs, config.episode_length, config.action_repeat)
-    agent = make_agent(config, base_env.observation_size, base_env.action_size)
+    obs_size = observation_size(base_env)
+    agent = make_agent(config, obs_size, base_env.action_size)
     return Trainer(config=config, env=env, agent=agent, optimizer=make_optimizer(),
-                   obs_size=base_env.observation_size, action_size=base_env.action_size, mesh=mesh,
+                   obs_size=obs_size, action_size=base_env.action_size, mesh=mesh,
                    frozen=tuple(frozen))

@@ -147,6 +147,9 @@ def test_fish_upright_and_upside_down_are_mirror_images():
 
 
 def test_every_transfer_pair_shares_one_body():
+    from o2v_jax.envs import observation_size
+
     for first, second in dmc.TRANSFER_PAIRS.values():
         a, b = dmc.PlaygroundEnv(first), dmc.PlaygroundEnv(second)
-        assert (a.observation_size, a.action_size) == (b.observation_size, b.action_size), (first, second)
+        assert (observation_size(a), a.action_size) == (observation_size(b), b.action_size), (first, second)
+        assert a.observation_size == observation_size(a)

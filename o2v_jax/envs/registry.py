@@ -52,3 +52,11 @@ def make_env(name: str, **kwargs) -> Env:
     if name not in _FACTORIES:
         raise KeyError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")
     return _FACTORIES[name](**kwargs)
+
+
+def observation_size(env: Env) -> int:
+    """The observation width from an abstract reset. Brax's `Env.observation_size` runs a real
+    reset op by op (hundreds of tiny compiles: ~15 s for an MJX task on a CPU) every time it is read."""
+    import jax
+
+    return int(jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1])

@@ -1,0 +1,152 @@
+"""The paper's transfer experiment: six DM Control pairs (MuJoCo Playground on MJX), 1M steps on
+task 1, then 1M on task 2 with everything carried over; O2V vs PPO vs DAC, seeds vmapped.
+
+    python -m experiments.transfer                                   # all pairs, o2v ppo dac, 10 seeds (GPU)
+    python -m experiments.transfer --pairs cheetah --algos o2v --freeze-embeddings
+    python -m experiments.transfer --report
+
+Each (pair, algo) is one `o2v_jax.run.train` call with `transfer_env` set (the paper protocol of
+`presets.paper`, 2M steps, switch at 1M). Task-k return = the mean training-episode return over
+the last 10% of that task's steps (as in experiments/mujoco_1m.py). Results go to
+experiments/results/transfer.json after every pair; pairs already there are skipped.
+"""
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from experiments.mujoco_1m import final_returns, fmt, mean_se
+
+HERE = Path(__file__).parent
+RESULTS = HERE / "results" / "transfer.json"
+# REFERENCE.md: the authors' returns at the end of task 1 -> end of task 2.
+AUTHORS = {
+    "cartpole": {"o2v": (857.9, 966.2), "ppo": (869.3, 826.4), "dac": (899.6, 974.1)},
+    "reacher": {"o2v": (694.2, 673.2), "ppo": (528.8, 330.6), "dac": (653.1, 519.0)},
+    "cheetah": {"o2v": (285.2, 235.1), "ppo": (290.0, 73.1), "dac": (265.0, 211.3)},
+    "fish": {"o2v": (673.3, 570.1), "ppo": (434.4, 287.3), "dac": (670.5, 503.9)},
+    "walker1": {"o2v": (928.0, 478.6), "ppo": (743.8, 235.2), "dac": (917.8, 586.6)},
+    "walker2": {"o2v": (380.3, 407.8), "ppo": (208.4, 72.6), "dac": (266.1, 360.8)},
+}
+WINDOW = 0.1
+
+
+def transfer_config(pair: str, algo: str, args):
+    from o2v_jax import presets
+    from o2v_jax.envs.dmc import TRANSFER_PAIRS
+
+    first, second = TRANSFER_PAIRS[pair]
+    config = presets.paper(first, algo, args.num_envs)
+    return replace(config, transfer_env=second, total_steps=2 * args.steps_per_task, transfer_at=args.steps_per_task,
+                   num_seeds=args.seeds, freeze_embeddings_on_transfer=args.freeze_embeddings,
+                   # DM Control rewards are in [0, 1] per step, 1000-step episodes without termination.
+                   episode_length=1000)
+
+
+def run_pair(pair: str, algo: str, args) -> dict:
+    import jax
+
+    from o2v_jax.run import RunOptions, train
+
+    config = transfer_config(pair, algo, args)
+    out = Path(args.runs_dir) / f"{pair}-{algo}{'-frozen' if args.freeze_embeddings else ''}"
+    if out.exists():
+        import shutil
+
+        shutil.rmtree(out)
+    t0 = time.perf_counter()
+    summary = train(config, out, RunOptions(progress=False, quiet=True, tensorboard=False, keep_checkpoints=1))
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    switch = summary["transfer"]["switch_step"]
+    task1 = [r for r in records if r["step"] <= switch]
+    task2 = [dict(r, step=r["step"] - switch) for r in records if r["step"] > switch]
+    return {
+        "pair": pair, "algo": algo, "task1_env": config.env, "task2_env": config.transfer_env,
+        "freeze_embeddings": args.freeze_embeddings, "seeds": args.seeds, "steps_per_task": switch,
+        "device": jax.devices()[0].device_kind,
+        "task1_return": final_returns(task1, switch, WINDOW),
+        "task2_return": final_returns(task2, config.steps_total - switch, WINDOW),
+        "curve": {"step": [r["step"] for r in records], "return_per_seed":
+                  [[r["episode_return_per_seed"][s] for r in records] for s in range(args.seeds)]},
+        "wall_s": round(time.perf_counter() - t0, 1), "sps_train": summary["sps_train"],
+    }
+
+
+def summarize(pairs: dict) -> dict:
+    out = {}
+    for r in pairs.values():
+        key = r["algo"] + ("+frozen" if r["freeze_embeddings"] else "")
+        out.setdefault(r["pair"], {})[key] = {"task1": mean_se(r["task1_return"])["mean"],
+                                              "task2": mean_se(r["task2_return"])["mean"],
+                                              "task2_se": mean_se(r["task2_return"])["se"], "n": r["seeds"]}
+    return out
+
+
+def report(record: dict) -> str:
+    lines = [f"Device: {record.get('device')}. Return at the end of task 1 -> end of task 2 (mean over seeds); "
+             "authors' numbers beside.", "", "| pair | algo | here | authors |", "|---|---|---|---|"]
+    for pair, algos in record.get("summary", {}).items():
+        for algo, s in algos.items():
+            a = AUTHORS.get(pair, {}).get(algo.split("+")[0])
+            lines.append(f"| {pair} | {algo} | {fmt(s['task1'])} -> {fmt(s['task2'])} (n={s['n']}) | "
+                         f"{'' if a is None else f'{a[0]} -> {a[1]}'} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    from o2v_jax.envs.dmc import TRANSFER_PAIRS
+
+    p = argparse.ArgumentParser(prog="python -m experiments.transfer", description=__doc__.splitlines()[0])
+    p.add_argument("--pairs", nargs="+", default=list(TRANSFER_PAIRS))
+    p.add_argument("--algos", nargs="+", default=["o2v", "ppo", "dac"])
+    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--steps-per-task", type=int, default=1_000_000)
+    p.add_argument("--num-envs", type=int, default=256)
+    p.add_argument("--freeze-embeddings", action="store_true")
+    p.add_argument("--out", default=str(RESULTS))
+    p.add_argument("--runs-dir", default="runs/transfer")
+    p.add_argument("--report", action="store_true", help="only print the table from the JSON")
+    args = p.parse_args(argv)
+    bad = [x for x in args.pairs if x not in TRANSFER_PAIRS]
+    if bad:
+        print(f"error: unknown pair(s) {bad}; valid: {', '.join(TRANSFER_PAIRS)}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    record = json.loads(out.read_text()) if out.exists() else {"pairs": {}}
+    if not args.report:
+        import jax
+
+        from o2v_jax.config import ConfigError, validate
+
+        try:
+            for pair in args.pairs:
+                for algo in args.algos:
+                    validate(transfer_config(pair, algo, args))
+        except ConfigError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        device = jax.devices()[0].device_kind
+        for pair in args.pairs:
+            for algo in args.algos:
+                key = f"{pair}/{algo}{'+frozen' if args.freeze_embeddings else ''}"
+                old = record["pairs"].get(key)
+                if old and old["device"] == device and old["seeds"] == args.seeds:
+                    print(f"{key}: already in {out}, skipped", flush=True)
+                    continue
+                r = run_pair(pair, algo, args)
+                record["pairs"][key] = r
+                record["summary"] = summarize(record["pairs"])
+                record["device"] = ", ".join(sorted({x["device"] for x in record["pairs"].values()}))
+                out.parent.mkdir(parents=True, exist_ok=True)
+                out.write_text(json.dumps(record, indent=1))
+                s1, s2 = mean_se(r["task1_return"]), mean_se(r["task2_return"])
+                print(f"{key}: task 1 {fmt(s1['mean'])} -> task 2 {fmt(s2['mean'])} ({r['wall_s']:.0f}s)", flush=True)
+    print(report(record))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
