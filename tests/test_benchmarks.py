@@ -29,3 +29,20 @@ def test_parity_summary_interpolates_and_takes_medians():
     }
     s = summarize(results, "cpu", 60_000_000)
     assert s["return_ratio_60M"] == 600 / 500 and s["return_ratio_30M"] == 300 / 250 and s["sps_ratio"] == 2.0
+
+
+def test_parity_file_continues_only_with_the_same_settings(tmp_path):
+    from benchmarks.brax_parity import load_earlier, save
+
+    out = tmp_path / "parity.json"
+    curve = {"curve": [{"step": 0, "eval_return": 0.0}, {"step": 100, "eval_return": 5.0}], "sps_steady": 10.0}
+    record = {"env": "ant", "steps": 100, "device": "H100", "brax_settings": {"num_envs": 4096},
+              "results": {"ours": {"seed_0": curve}, "brax": {}}}
+    save(record, out)
+    assert "summary" not in record and not out.with_suffix(".md").exists()  # one trainer only: no ratio yet
+    assert load_earlier(out, dict(record, results={})) == {"ours": {"seed_0": curve}, "brax": {}}
+    for change in ({"steps": 200}, {"device": "H200"}, {"brax_settings": {"num_envs": 1024}}):
+        assert load_earlier(out, dict(record, **change)) is None
+    record["results"]["brax"]["seed_0"] = dict(curve, sps_steady=5.0)
+    save(record, out)
+    assert record["summary"]["sps_ratio"] == 2.0 and out.with_suffix(".md").exists()

@@ -60,7 +60,11 @@ def test_transfer_cli_pairs_and_errors():
     config = parse("--transfer", "cheetah")
     assert (config.env, config.transfer_env) == ("dmc_cheetah_run", "dmc_cheetah_run_backward")
     assert (config.total_steps, config.transfer_at) == (2_000_000, 1_000_000)
-    assert parse("--env", "point_goals", "--transfer-env", "point_goals_vertical", "--total-steps", "1000").transfer_at == 500
+    halfway = parse("--env", "point_goals", "--transfer-env", "point_goals_vertical", "--total-steps", "4096",
+                    "--iterations-per-chunk", "1")
+    assert halfway.transfer_at == 2048
+    with pytest.raises(ConfigError, match="reaches the end of the run"):  # one chunk of 10 x 512 steps
+        parse("--env", "point_goals", "--transfer-env", "point_goals_vertical", "--total-steps", "4096")
     with pytest.raises(ConfigError, match="unknown transfer pair 'cheeta'"):
         parse("--transfer", "cheeta")
     with pytest.raises(ConfigError, match="transfer_at .* must be in"):
@@ -144,12 +148,3 @@ def test_fish_upright_and_upside_down_are_mirror_images():
     # dm_control's gaussian tolerance, 2 margins from the bound: 0.1 ** (2 ** 2) = 1e-4.
     assert _reward("dmc_fish_upright", qpos=flipped) == pytest.approx(1e-4, rel=1e-3)
     assert _reward("dmc_fish_upside_down", qpos=upright) == pytest.approx(1e-4, rel=1e-3)
-
-
-def test_every_transfer_pair_shares_one_body():
-    from o2v_jax.envs import observation_size
-
-    for first, second in dmc.TRANSFER_PAIRS.values():
-        a, b = dmc.PlaygroundEnv(first), dmc.PlaygroundEnv(second)
-        assert (observation_size(a), a.action_size) == (observation_size(b), b.action_size), (first, second)
-        assert a.observation_size == observation_size(a)

@@ -1,0 +1,109 @@
+"""Why some MJX tasks step slower than ant, and what a cheaper solver setting costs in fidelity.
+
+    python -m benchmarks.physics_cost                          # ant hopper halfcheetah walker2d, 4096 envs (GPU)
+    python -m benchmarks.physics_cost --num-envs 128 --steps 100  # a CPU
+
+For each task: the physics settings Brax's MJX model uses (substeps per agent step, timestep,
+constraint-solver iterations and line-search iterations), the time of a batched env step with
+those settings and with Brax's ant/humanoid solver budget (1 iteration, 4 line-search
+iterations), and how far the cheap solver's trajectory drifts from the default one (max |qpos|
+difference after `--steps` steps of the same random actions from the same states), next to the
+drift that a 1e-6 nudge of the initial qpos causes under the default solver (how chaotic the
+task is anyway). Rows go to benchmarks/results/physics-<device>.json.
+"""
+
+import argparse
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+CHEAP = {"iterations": 1, "ls_iterations": 4}  # Brax's settings for MJX ant and humanoid
+
+
+def solver(env) -> dict:
+    opt = env.sys.opt
+    return {"n_frames": int(env._n_frames), "timestep": round(float(opt.timestep), 5),
+            "iterations": int(opt.iterations), "ls_iterations": int(opt.ls_iterations)}
+
+
+def with_solver(env, iterations: int, ls_iterations: int):
+    env.sys = env.sys.replace(opt=env.sys.opt.replace(iterations=iterations, ls_iterations=ls_iterations))
+    return env
+
+
+def rollout_fn(env, num_envs: int, steps: int):
+    import jax
+
+    def run(state, actions):
+        def body(s, a):
+            s = jax.vmap(env.step)(s, a)
+            return s, s.pipeline_state.qpos
+
+        return jax.lax.scan(body, state, actions)
+
+    return jax.jit(run)
+
+
+def measure(name: str, num_envs: int, steps: int, repeats: int) -> dict:
+    import jax
+
+    from o2v_jax.envs import make_env
+
+    default = make_env(name)
+    settings = solver(default)
+    cheap = with_solver(make_env(name), **CHEAP)
+    keys = jax.random.split(jax.random.PRNGKey(0), num_envs)
+    state = jax.jit(jax.vmap(default.reset))(keys)
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, num_envs, default.action_size), minval=-1, maxval=1)
+    out = {"env": name, **settings}
+    trajectories = {}
+    for label, env in (("default", default), ("cheap", cheap)):
+        run = rollout_fn(env, num_envs, steps)
+        t0 = time.perf_counter()
+        jax.block_until_ready(run(state, actions))  # compile + first run
+        out[f"{label}_compile_s"] = round(time.perf_counter() - t0, 2)
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            _, qpos = jax.block_until_ready(run(state, actions))
+            times.append(time.perf_counter() - t)
+        out[f"{label}_ms_per_step"] = round(1e3 * float(np.median(times)) / steps, 3)
+        trajectories[label] = np.asarray(qpos)
+    nudged = state.replace(pipeline_state=state.pipeline_state.replace(qpos=state.pipeline_state.qpos + 1e-6))
+    _, qpos_nudged = rollout_fn(default, num_envs, steps)(nudged, actions)
+    drift = lambda a, b: float(np.nanmedian(np.max(np.abs(a - b)[-1], axis=-1)))
+    out["cheap_vs_default_qpos_drift"] = round(drift(trajectories["cheap"], trajectories["default"]), 5)
+    out["nudge_1e-6_qpos_drift"] = round(drift(np.asarray(qpos_nudged), trajectories["default"]), 5)
+    out["speedup"] = round(out["default_ms_per_step"] / out["cheap_ms_per_step"], 2)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.physics_cost", description=__doc__.splitlines()[0])
+    p.add_argument("--envs", nargs="+", default=["ant", "hopper", "halfcheetah", "walker2d"])
+    p.add_argument("--num-envs", type=int, default=4096)
+    p.add_argument("--steps", type=int, default=200, help="agent steps per timed rollout (and the drift horizon)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out-dir", default="benchmarks/results")
+    args = p.parse_args(argv)
+    import jax
+
+    device = jax.devices()[0].device_kind
+    rows = []
+    path = Path(args.out_dir) / f"physics-{re.sub(r'[^A-Za-z0-9]+', '-', device).strip('-').lower()}.json"
+    for name in args.envs:
+        row = dict(measure(name, args.num_envs, args.steps, args.repeats), num_envs=args.num_envs, steps=args.steps,
+                   device=device, jax_version=jax.__version__)
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
