@@ -185,10 +185,9 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
     counts = record.get("param_counts", {})
     if counts:
         lines += ["", "Parameters per agent (this engine's networks, the paper's sizes: K=4, d=40, 64-64):", "",
-                  "| task | " + " | ".join(ALGOS) + " | O2V / mean of baselines |", "|---|" + "---|" * (len(ALGOS) + 1)]
+                  "| task | " + " | ".join(ALGOS) + " | O2V / DAC |", "|---|" + "---|" * (len(ALGOS) + 1)]
         for task, c in counts.items():
-            base = [c[a] for a in ALGOS if a != "o2v" and a in c]
-            ratio = c["o2v"] / np.mean(base) if base and "o2v" in c else None
+            ratio = c["o2v"] / c["dac"] if "o2v" in c and "dac" in c else None
             lines.append(f"| {task} | " + " | ".join(f"{c.get(a, 0):,}" for a in ALGOS) + f" | {fmt(ratio, 3)} |")
     text = "\n".join(lines)
     start, end = "<!-- RESULTS:mujoco_1m -->", "<!-- /RESULTS:mujoco_1m -->"
