@@ -24,6 +24,7 @@ import json
 import math
 import sys
 import time
+import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -216,9 +217,11 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
             if r is None:
                 continue
             curves = np.array([[np.nan if v is None else v for v in c] for c in r["curve"]["return_per_seed"]])
-            with np.errstate(all="ignore"):
+            with np.errstate(all="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
                 mean = np.nanmean(curves, axis=0)
-            ax.plot(r["curve"]["step"], mean, label=algo)
+            finite = np.isfinite(mean)  # chunks in which no episode ended (synchronised 1000-step episodes)
+            ax.plot(np.asarray(r["curve"]["step"])[finite], mean[finite], label=algo)
         ax.set_title(task, fontsize=9)
         ax.tick_params(labelsize=7)
     axes.flat[0].legend(fontsize=7)
