@@ -189,28 +189,23 @@ class _Loggers:
             self.wandb.finish()
 
 
-@dataclass(frozen=True)
-class _TransferPlan:
-    """The second task of a transfer run: its trainer (same shapes, other reward/model)."""
+def _second_task_trainer(config: TrainConfig, mesh, abstract):
+    """The trainer of a transfer run's second task, or a ConfigError if its train state is not
+    shaped like the first task's (another body)."""
+    from o2v_jax.engine import make_train
 
-    trainer: object
-
-    @staticmethod
-    def make(config: TrainConfig, mesh, abstract) -> "_TransferPlan":
-        from o2v_jax.engine import make_train
-
-        second = replace(config, env=config.transfer_env, transfer_env="", transfer_at=0,
-                         freeze_embeddings_on_transfer=False)
-        frozen = ("option_embeddings",) if config.freeze_embeddings_on_transfer else ()
-        trainer = make_train(second, mesh=mesh, frozen=frozen)
-        other = jax.eval_shape(jax.vmap(trainer.init), seed_keys(config))
-        mine = [(jax.tree_util.keystr(k), x.shape, x.dtype) for k, x in jax.tree_util.tree_flatten_with_path(abstract)[0]]
-        theirs = [(jax.tree_util.keystr(k), x.shape, x.dtype) for k, x in jax.tree_util.tree_flatten_with_path(other)[0]]
-        if mine != theirs:
-            diff = next((a, b) for a, b in zip(mine + [None], theirs + [None]) if a != b)
-            raise ConfigError(f"cannot transfer {config.env} -> {config.transfer_env}: their train states differ "
-                              f"({diff[0]} vs {diff[1]}); the tasks need the same body (observation and action sizes)")
-        return _TransferPlan(trainer)
+    second = replace(config, env=config.transfer_env, transfer_env="", transfer_at=0,
+                     freeze_embeddings_on_transfer=False)
+    frozen = ("option_embeddings",) if config.freeze_embeddings_on_transfer else ()
+    trainer = make_train(second, mesh=mesh, frozen=frozen)
+    other = jax.eval_shape(jax.vmap(trainer.init), seed_keys(config))
+    describe_leaves = lambda tree: [(k, x.shape, x.dtype) for k, x in zip(checkpoint.leaf_paths(tree), jax.tree.leaves(tree))]
+    mine, theirs = describe_leaves(abstract), describe_leaves(other)
+    if mine != theirs:
+        diff = next((a, b) for a, b in zip(mine + [None], theirs + [None]) if a != b)
+        raise ConfigError(f"cannot transfer {config.env} -> {config.transfer_env}: their train states differ "
+                          f"({diff[0]} vs {diff[1]}); the tasks need the same body (observation and action sizes)")
+    return trainer
 
 
 def check_options(options: RunOptions) -> None:
@@ -238,7 +233,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
     keys = seed_keys(config)
     abstract = jax.eval_shape(jax.vmap(trainer.init), keys)
     shardings = sharding.state_shardings(abstract, mesh, config.num_envs)
-    transfer = _TransferPlan.make(config, mesh, abstract) if config.transfer_env else None
+    second_trainer = _second_task_trainer(config, mesh, abstract) if config.transfer_env else None
 
     host = {"step": 0, "chunk": 0, "wall_time_s": 0.0}
     t_start = time.perf_counter()
@@ -266,9 +261,9 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
                                        out_shardings=(shardings, sharding.replicated(mesh)),
                                        donate_argnums=donate).lower(state).compile()
     steps_per_chunk = config.chunk_iterations * config.steps_per_iteration
-    switch_chunk = None if transfer is None else math.ceil(config.transfer_at / steps_per_chunk)
+    switch_chunk = None if second_trainer is None else math.ceil(config.transfer_at / steps_per_chunk)
     on_second_task = switch_chunk is not None and host["chunk"] >= switch_chunk
-    chunk = compile_chunk(transfer.trainer if on_second_task else trainer)
+    chunk = compile_chunk(second_trainer if on_second_task else trainer)
     t_compile = time.perf_counter() - t0
     say(f"  init {t_init:.1f}s (includes its compile), train-chunk compile {t_compile:.1f}s")
 
@@ -297,8 +292,8 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
             for c in range(first_chunk, config.num_chunks):
                 if c == switch_chunk and not on_second_task:
                     t_switch = time.perf_counter()
-                    state = jax.jit(jax.vmap(transfer.trainer.switch_task), out_shardings=shardings)(state)
-                    chunk, on_second_task = compile_chunk(transfer.trainer), True
+                    state = jax.jit(jax.vmap(second_trainer.switch_task), out_shardings=shardings)(state)
+                    chunk, on_second_task = compile_chunk(second_trainer), True
                     say(f"  step {c * steps_per_chunk:,}: switched to {config.transfer_env} "
                         f"(compile {time.perf_counter() - t_switch:.1f}s)")
                 t_chunk = time.perf_counter()
@@ -309,7 +304,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
                 sps = steps_per_chunk * config.num_seeds / (now - t_chunk)
                 wall = wall_before + now - t_start
                 last_record = log_record(config, step, wall, sps, metrics)
-                if transfer is not None:
+                if second_trainer is not None:
                     last_record["task"] = config.transfer_env if on_second_task else config.env
                     if not on_second_task:
                         task1_record = last_record
@@ -351,7 +346,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
         "final_episode_return_per_seed": None if last_record is None else last_record["episode_return_per_seed"],
         "jax_version": jax.__version__,
     }
-    if transfer is not None:
+    if second_trainer is not None:
         summary["transfer"] = {"task1": config.env, "task2": config.transfer_env, "switch_step": switch_chunk * steps_per_chunk,
                                "task1_final_return": None if task1_record is None else task1_record["episode_return"],
                                "task1_final_return_per_seed": None if task1_record is None
