@@ -92,23 +92,29 @@ def steps_to_fraction(curve_steps, curve_returns, final: float, first: float, fr
     return None
 
 
+def train_fresh(config, out: Path, **options) -> tuple[dict, list[dict]]:
+    """Train `config` into a fresh `out` (an earlier, cut-off attempt is removed); (summary, log records)."""
+    import shutil
+
+    from o2v_jax.run import RunOptions, train
+
+    if out.exists():
+        shutil.rmtree(out)
+    summary = train(config, out, RunOptions(progress=False, quiet=True, tensorboard=False, keep_checkpoints=1, **options))
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    return summary, records
+
+
 def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
     import jax
 
     from o2v_jax import presets
     from o2v_jax.evaluate import evaluate
-    from o2v_jax.run import RunOptions, train
 
     config = replace(presets.paper(task, algo, args.num_envs), num_seeds=args.seeds, total_steps=args.steps)
     out = runs_dir / f"{task}-{algo}"
-    if out.exists():
-        import shutil
-
-        shutil.rmtree(out)
     t0 = time.perf_counter()
-    summary = train(config, out, RunOptions(progress=False, quiet=True, tensorboard=False, checkpoint_every=0,
-                                            keep_checkpoints=1))
-    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    summary, records = train_fresh(config, out)
     finals = final_returns(records, config.steps_total, PROTOCOL["final_window"])
     ev = evaluate(out, episodes=args.eval_episodes, deterministic=True, write=True)
     steps = [r["step"] for r in records]
@@ -264,6 +270,8 @@ def main(argv=None) -> int:
     out = Path(args.out)
     record = load(out)
     readme, plots = HERE / "README.md", HERE / "results"
+    if out.resolve() != RESULTS.resolve():  # a side run (another --out) leaves the committed report alone
+        readme, plots = out.with_suffix(".md"), out.parent
     if args.report:
         report(record, readme, plots)
         return 0

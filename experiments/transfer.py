@@ -18,7 +18,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from experiments.mujoco_1m import final_returns, fmt, mean_se
+from experiments.mujoco_1m import final_returns, fmt, mean_se, train_fresh
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "transfer.json"
@@ -49,17 +49,10 @@ def transfer_config(pair: str, algo: str, args):
 def run_pair(pair: str, algo: str, args) -> dict:
     import jax
 
-    from o2v_jax.run import RunOptions, train
-
     config = transfer_config(pair, algo, args)
     out = Path(args.runs_dir) / f"{pair}-{algo}{'-frozen' if args.freeze_embeddings else ''}"
-    if out.exists():
-        import shutil
-
-        shutil.rmtree(out)
     t0 = time.perf_counter()
-    summary = train(config, out, RunOptions(progress=False, quiet=True, tensorboard=False, keep_checkpoints=1))
-    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    summary, records = train_fresh(config, out)
     switch = summary["transfer"]["switch_step"]
     task1 = [r for r in records if r["step"] <= switch]
     task2 = [dict(r, step=r["step"] - switch) for r in records if r["step"] > switch]

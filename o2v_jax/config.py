@@ -131,6 +131,13 @@ class TrainConfig:
         return -(-self.num_iterations // self.chunk_iterations)
 
     @property
+    def switch_chunk(self) -> int | None:
+        """Transfer runs: the chunk that starts on the second task (transfer_at rounded up)."""
+        if not self.transfer_env:
+            return None
+        return -(-self.transfer_at // (self.chunk_iterations * self.steps_per_iteration))
+
+    @property
     def steps_total(self) -> int:
         """Steps a run really takes per seed: total_steps rounded up to whole chunks."""
         return self.num_chunks * self.chunk_iterations * self.steps_per_iteration
@@ -183,8 +190,8 @@ def validate(config: TrainConfig) -> None:
             raise ConfigError(f"unknown transfer env {config.transfer_env!r}; valid: {', '.join(ENV_NAMES)}")
         if not 0 < config.transfer_at < config.total_steps:
             raise ConfigError(f"transfer_at ({config.transfer_at}) must be in (0, total_steps={config.total_steps})")
-        per_chunk = config.chunk_iterations * config.steps_per_iteration
-        if -(-config.transfer_at // per_chunk) >= config.num_chunks:
+        if config.switch_chunk >= config.num_chunks:
+            per_chunk = config.chunk_iterations * config.steps_per_iteration
             raise ConfigError(f"transfer_at ({config.transfer_at}) rounds up to whole chunks of {per_chunk} steps "
                               f"and reaches the end of the run: lower --iterations-per-chunk or --transfer-at")
     elif config.transfer_at or config.freeze_embeddings_on_transfer:

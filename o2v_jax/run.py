@@ -261,7 +261,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
                                        out_shardings=(shardings, sharding.replicated(mesh)),
                                        donate_argnums=donate).lower(state).compile()
     steps_per_chunk = config.chunk_iterations * config.steps_per_iteration
-    switch_chunk = None if second_trainer is None else math.ceil(config.transfer_at / steps_per_chunk)
+    switch_chunk = config.switch_chunk
     on_second_task = switch_chunk is not None and host["chunk"] >= switch_chunk
     chunk = compile_chunk(second_trainer if on_second_task else trainer)
     t_compile = time.perf_counter() - t0

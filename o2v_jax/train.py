@@ -126,12 +126,10 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
 def config_from_args(args: argparse.Namespace, accelerator: bool) -> TrainConfig:
     from o2v_jax.envs import ENV_NAMES
     from o2v_jax.envs.dmc import TRANSFER_PAIRS
-
-    TRANSFER_ENV = {k: v[0] for k, v in TRANSFER_PAIRS.items()}
     from o2v_jax import presets
     from o2v_jax.presets import preset
 
-    env = args.env or (TRANSFER_ENV.get(args.transfer) if args.transfer else None) or "ant"
+    env = args.env or TRANSFER_PAIRS.get(args.transfer, ("ant",))[0]
     if env not in ENV_NAMES:  # before the preset lookup, so the message lists the choices
         raise ConfigError(f"unknown env {env!r}; valid: {', '.join(ENV_NAMES)}")
     if args.preset == "brax":

@@ -11,8 +11,6 @@ torso height of 0.6 (stand: 1.2); fish upright is dm_control's Fish-Upright rewa
 axis up) and fish upside-down the same reward on the torso pointing down.
 """
 
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
@@ -113,12 +111,7 @@ class PlaygroundEnv(Env):
     """Brax's `Env` interface over a Playground `MjxEnv`: its `data` is Brax's `pipeline_state`."""
 
     def __init__(self, name: str):
-        self._name = name
         self._env = make_playground(name)
-
-    @property
-    def unwrapped_playground(self) -> Any:
-        return self._env
 
     @property
     def observation_size(self) -> int:
