@@ -40,7 +40,41 @@ def our_config(args, seed: int):
                      num_minibatches=args.num_minibatches, gae_horizon=args.unroll_length,
                      episode_length=args.episode_length,
                      total_steps=args.steps, seed=seed)
+    config = replace(config, **parse_overrides(args.ours_set))
     return replace(config, iterations_per_chunk=max(1, config.num_iterations // args.evals))
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """`field=value` strings -> TrainConfig changes, each value parsed as the field's type."""
+    import dataclasses
+
+    from o2v_jax.config import ConfigError, TrainConfig
+
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in fields or name in ("hparams", "seed"):
+            raise ConfigError(f"--ours-set takes FIELD=VALUE with a TrainConfig field, got {item!r}")
+        default = getattr(TrainConfig(), name)
+        if isinstance(default, bool):
+            if value not in ("true", "false"):
+                raise ConfigError(f"--ours-set {name} takes true or false, got {value!r}")
+            out[name] = value == "true"
+        elif isinstance(default, tuple):
+            out[name] = tuple(int(v) for v in value.split(","))
+        else:
+            out[name] = type(default)(value)
+    return out
+
+
+def ours_record(args) -> dict:
+    """Our config as JSON, seed left out: what an earlier "ours" run must match to be kept."""
+    import dataclasses
+
+    config = dataclasses.asdict(our_config(args, 0))
+    config.pop("seed")
+    return json.loads(json.dumps(config))
 
 
 def run_brax(args, seed: int) -> dict:
@@ -163,15 +197,25 @@ def versions() -> dict:
 
 
 def load_earlier(out: Path, record: dict) -> dict | None:
-    """The finished runs of an earlier call with the same env, steps, device and settings, if any."""
+    """The finished runs of an earlier call with the same env, steps, device and settings, if any.
+
+    Its "ours" runs are kept only when our config is the same too; otherwise they move to
+    record["superseded"] (with the config they ran) and are run again, Brax's runs are kept."""
     if not out.exists():
         return None
     try:
         old = json.loads(out.read_text())
     except json.JSONDecodeError:
         return None
-    same = all(old.get(k) == record[k] for k in ("env", "steps", "device", "brax_settings"))
-    return old.get("results") if same else None
+    if not all(old.get(k) == record[k] for k in ("env", "steps", "device", "brax_settings")):
+        return None
+    results = old.get("results", {"ours": {}, "brax": {}})
+    record["superseded"] = old.get("superseded", [])
+    if "ours_config" in record and old.get("ours_config") != record["ours_config"] and results["ours"]:
+        record["superseded"].append({"ours_config": old.get("ours_config"), "ours": results["ours"],
+                                     "summary": old.get("summary")})
+        results = dict(results, ours={})
+    return results
 
 
 def save(record: dict, out: Path) -> None:
@@ -196,6 +240,8 @@ def main(argv=None) -> int:
     p.add_argument("--eval-envs", type=int, default=128)
     p.add_argument("--episode-length", type=int, default=1000)
     p.add_argument("--only", choices=("ours", "brax"), default=None, help="run one trainer only")
+    p.add_argument("--ours-set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="change one TrainConfig field of ours (repeatable), e.g. kernel_init=orthogonal")
     p.add_argument("--out", default="benchmarks/results/brax_parity.json")
     args = p.parse_args(argv)
     if (args.batch_size * args.num_minibatches) % args.num_envs:
@@ -214,7 +260,8 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     record = {"env": args.env, "steps": args.steps, "device": device, "versions": versions(),
-              "brax_settings": brax_settings(args), "results": {"ours": {}, "brax": {}}}
+              "brax_settings": brax_settings(args), "ours_config": ours_record(args),
+              "results": {"ours": {}, "brax": {}}}
     earlier = load_earlier(out, record)
     if earlier is not None:
         record["results"] = earlier

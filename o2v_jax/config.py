@@ -9,6 +9,7 @@ import jax.numpy as jnp
 
 UPDATE_MODES = ("joint", "alternating")
 ACTIVATIONS = ("tanh", "relu", "swish")
+KERNEL_INITS = ("orthogonal", "lecun_uniform")  # the baselines' MLPs; o2v keeps Flax's LeCun normal
 
 
 class HParams(flax.struct.PyTreeNode):
@@ -70,7 +71,9 @@ class TrainConfig:
     squash_actions: bool = False
     """Baselines: Brax's tanh-Gaussian (action = tanh(sample)) instead of a Gaussian with tanh mean."""
     state_dependent_std: bool = True
-    """PPO: std from the policy network (True) or one learned parameter per action dim (Brax)."""
+    """PPO: std from the policy network (True, also Brax's tanh-normal) or one learned parameter per action dim."""
+    kernel_init: str = "orthogonal"
+    """Baselines' MLP weights: 'orthogonal' (gain sqrt 2, policy outputs 0.01) or Brax's 'lecun_uniform'."""
     first_option_hidden: int = 64
     """Hidden width of the first-step option head P(o_0 | s_0)."""
     dropout: float = 0.0
@@ -168,6 +171,11 @@ def validate(config: TrainConfig) -> None:
         widths = getattr(config, name)
         if not widths or any(h <= 0 for h in widths):
             raise ConfigError(f"{name} widths must be positive, got {widths}")
+    if config.kernel_init not in KERNEL_INITS:
+        raise ConfigError(f"unknown kernel_init {config.kernel_init!r}; valid: {', '.join(KERNEL_INITS)}")
+    if config.kernel_init != "orthogonal" and config.algo == "o2v":
+        raise ConfigError(f"kernel_init {config.kernel_init!r} applies to the baselines' MLPs; o2v's layers keep "
+                          "Flax's LeCun-normal init")
     if config.actor_activation not in ("",) + ACTIVATIONS:
         raise ConfigError(f"unknown actor_activation {config.actor_activation!r}; valid: {', '.join(ACTIVATIONS)}")
     if config.gae_horizon < 0 or (config.gae_horizon and config.unroll_length % config.gae_horizon):

@@ -69,14 +69,16 @@ _BRAX_GAE_HORIZON = {"ant": 5, "halfcheetah": 20, "humanoid": 10, "humanoidstand
 
 def brax_ppo(env: str) -> TrainConfig:
     """Brax's own PPO, as exactly as this engine expresses it: flat PPO with Brax's networks
-    (policy 4 x 32 swish with a tanh-Gaussian and a learned std parameter, value 5 x 256 swish),
-    GAE over Brax's short unrolls, and the GPU preset's (Brax's) sizes and hyperparameters.
+    (policy 4 x 32 swish whose output gives a tanh-Gaussian's mean and std, value 5 x 256 swish,
+    both LeCun-uniform initialised), GAE over Brax's short unrolls, and the GPU preset's
+    (Brax's) sizes and hyperparameters.
     Left different: Brax recomputes advantages with the current value net in every minibatch
     and masks time-limit steps out of the loss; here advantages come from the rollout and
     time limits are bootstrapped."""
     base = preset(env, accelerator=True)
     return replace(base, algo="ppo", hidden=(32,) * 4, actor_activation="swish", critic_hidden=(256,) * 5,
-                   critic_activation="swish", squash_actions=True, state_dependent_std=False,
+                   critic_activation="swish", squash_actions=True, state_dependent_std=True,
+                   kernel_init="lecun_uniform",
                    gae_horizon=_BRAX_GAE_HORIZON.get(env, 5))
 
 

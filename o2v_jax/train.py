@@ -10,7 +10,7 @@ import sys
 import time
 from dataclasses import replace
 
-from o2v_jax.config import ACTIVATIONS, UPDATE_MODES, ConfigError, TrainConfig, validate
+from o2v_jax.config import ACTIVATIONS, KERNEL_INITS, UPDATE_MODES, ConfigError, TrainConfig, validate
 
 # flag -> TrainConfig field (None: same name with dashes)
 _CONFIG_FLAGS = {
@@ -45,6 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--actor-activation", choices=ACTIVATIONS, default=None,
                    help="policy activation (default: relu for o2v's decoder, tanh for the baselines)")
     p.add_argument("--squash-actions", action="store_true", help="baselines: Brax's tanh-Gaussian policy")
+    p.add_argument("--kernel-init", choices=KERNEL_INITS, default=None, help="baselines' MLP weight init")
     p.add_argument("--update-mode", choices=UPDATE_MODES, default=None)
     p.add_argument("--no-detach-embeddings", action="store_true", help="let decoder/critic gradients reach the embeddings")
     p.add_argument("--no-bootstrap-truncation", action="store_true", help="treat time limits as terminal (authors)")
@@ -95,6 +96,8 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
         changes["actor_activation"] = args.actor_activation
     if args.squash_actions:
         changes["squash_actions"] = True
+    if args.kernel_init is not None:
+        changes["kernel_init"] = args.kernel_init
     if args.update_mode is not None:
         changes["update_mode"] = args.update_mode
     if args.no_detach_embeddings:
@@ -133,6 +136,9 @@ def config_from_args(args: argparse.Namespace, accelerator: bool) -> TrainConfig
     if env not in ENV_NAMES:  # before the preset lookup, so the message lists the choices
         raise ConfigError(f"unknown env {env!r}; valid: {', '.join(ENV_NAMES)}")
     if args.preset == "brax":
+        if args.algo == "o2v":
+            raise ConfigError("--preset brax is Brax's PPO networks for the baselines (ppo, dac, ppoc, ahp); "
+                              "for o2v use --preset gpu")
         config = presets.brax_ppo(env)
     else:
         use_gpu = accelerator if args.preset == "auto" else args.preset == "gpu"

@@ -9,10 +9,12 @@ import pytest
 
 import o2v_jax
 from o2v_jax import gae as gae_lib
+from o2v_jax import presets
 from o2v_jax.agents import AGENT_NAMES
 from o2v_jax.agents.ahp import augmented_value, joint_log_prob
 from o2v_jax.agents.common import GaussianHead
 from o2v_jax.agents.dac import high_policy_probs
+from o2v_jax.agents.ppo import PPONetwork
 from o2v_jax.agents.ppoc import arrival_value
 from o2v_jax.config import ConfigError, TrainConfig, validate
 from o2v_jax.engine import gae_cuts, make_train
@@ -140,11 +142,44 @@ def test_brax_preset_is_brax_ppo_on_ant():
     assert config.algo == "ppo" and config.num_envs == 4096 and config.unroll_length == 80
     assert config.gae_horizon == 5 and config.num_minibatches == 32 and config.num_epochs == 4
     assert config.batch_size // config.num_minibatches == 2048 * 5  # Brax: 2048 unrolls of 5 per minibatch
-    assert config.squash_actions and not config.state_dependent_std and config.hidden == (32,) * 4
+    assert config.squash_actions and config.state_dependent_std and config.hidden == (32,) * 4
+    assert config.kernel_init == "lecun_uniform"
     hp = config.hparams
     assert (hp.discount, hp.reward_scaling, hp.action_entropy_coef, hp.clip_eps, hp.max_grad_norm) == \
         (0.97, 10.0, 1e-2, 0.3, 0.0)
     assert config_from_args(build_parser().parse_args(["--preset", "brax", "--algo", "dac"]), False).algo == "dac"
+    with pytest.raises(ConfigError, match="preset gpu"):
+        config_from_args(build_parser().parse_args(["--preset", "brax", "--algo", "o2v"]), False)
+
+
+def test_brax_preset_networks_have_brax_ppo_shapes_and_init():
+    """Our `--preset brax` PPO against Brax's own make_ppo_networks: the same layer shapes for the
+    policy (whose output holds the tanh-normal's loc and scale) and the value net, the same
+    LeCun-uniform weight scale, zero biases."""
+    from brax.training.agents.ppo import networks as brax_networks
+
+    obs, act = 27, 8
+    c = presets.brax_ppo("ant")
+    ours = PPONetwork(action_size=act, hidden=c.hidden, activation=c.actor_activation, critic_hidden=c.critic_hidden,
+                      critic_activation=c.critic_activation, state_dependent_std=c.state_dependent_std,
+                      kernel_init=c.kernel_init)
+    params = ours.init(jax.random.PRNGKey(0), jnp.zeros((1, obs)))["params"]
+    brax = brax_networks.make_ppo_networks(obs, act)
+    brax_policy = brax.policy_network.init(jax.random.PRNGKey(0))["params"]
+    brax_value = brax.value_network.init(jax.random.PRNGKey(0))["params"]
+
+    def shapes(tree):
+        return [tuple(layer["kernel"].shape) for layer in tree.values()]
+
+    assert shapes(params["policy"]) == shapes(brax_policy) == [(obs, 32)] + [(32, 32)] * 3 + [(32, 2 * act)]
+    assert shapes(params["value"]) == shapes(brax_value)
+    for layer in list(params["policy"].values()) + list(params["value"].values()):
+        w, bound = np.asarray(layer["kernel"]), np.sqrt(3.0 / layer["kernel"].shape[0])
+        assert np.abs(w).max() <= bound and np.abs(w).max() > 0.9 * bound  # U(-bound, bound)
+        assert np.all(np.asarray(layer["bias"]) == 0.0)
+    raw, _ = ours.apply({"params": params}, jax.random.normal(jax.random.PRNGKey(1), (64, obs)))
+    std = GaussianHead(squash=True).std(raw)
+    assert np.std(np.asarray(std)) > 1e-3  # the std depends on the state, as Brax's tanh-normal policy
 
 
 def test_state_independent_std_is_one_learned_parameter_per_action():

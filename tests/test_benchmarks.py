@@ -1,5 +1,6 @@
 """The benchmark helpers that must be right for their numbers to mean anything."""
 
+import pytest
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -46,3 +47,32 @@ def test_parity_file_continues_only_with_the_same_settings(tmp_path):
     record["results"]["brax"]["seed_0"] = dict(curve, sps_steady=5.0)
     save(record, out)
     assert record["summary"]["sps_ratio"] == 2.0 and out.with_suffix(".md").exists()
+
+
+def test_parity_reruns_ours_when_our_config_changed_and_keeps_brax(tmp_path):
+    from benchmarks.brax_parity import load_earlier, save
+
+    out = tmp_path / "parity.json"
+    curve = {"curve": [{"step": 0, "eval_return": 0.0}, {"step": 100, "eval_return": 5.0}], "sps_steady": 10.0}
+    record = {"env": "ant", "steps": 100, "device": "H100", "brax_settings": {"num_envs": 4096},
+              "ours_config": {"kernel_init": "orthogonal"},
+              "results": {"ours": {"seed_0": curve}, "brax": {"seed_0": curve}}}
+    save(record, out)
+    same = dict(record, results={})
+    assert load_earlier(out, same) == record["results"] and same["superseded"] == []
+    changed = dict(record, ours_config={"kernel_init": "lecun_uniform"}, results={})
+    assert load_earlier(out, changed) == {"ours": {}, "brax": {"seed_0": curve}}
+    assert changed["superseded"][0]["ours_config"] == {"kernel_init": "orthogonal"}
+    assert changed["superseded"][0]["ours"] == {"seed_0": curve}
+
+
+def test_parity_overrides_parse_by_field_type_and_reject_unknown_fields():
+    from benchmarks.brax_parity import parse_overrides
+    from o2v_jax.config import ConfigError
+
+    assert parse_overrides(["kernel_init=orthogonal", "state_dependent_std=false", "hidden=64,64",
+                            "num_epochs=8"]) == {"kernel_init": "orthogonal", "state_dependent_std": False,
+                                                 "hidden": (64, 64), "num_epochs": 8}
+    for bad in (["nope=1"], ["num_epochs"], ["state_dependent_std=yes"], ["seed=3"]):
+        with pytest.raises(ConfigError):
+            parse_overrides(bad)

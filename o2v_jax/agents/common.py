@@ -21,20 +21,25 @@ class MLP(nn.Module):
     out: int
     activation: str = "tanh"
     out_scale: float = 1.0  # orthogonal gain of the output layer (small for policy heads)
+    kernel_init: str = "orthogonal"  # or "lecun_uniform" on every layer, out_scale unused (Brax's MLPs)
 
     @nn.compact
     def __call__(self, x):
         act = ACTIVATIONS[self.activation]
+        lecun = self.kernel_init == "lecun_uniform"
+        hidden_init = nn.initializers.lecun_uniform() if lecun else orthogonal(math.sqrt(2.0))
+        out_init = nn.initializers.lecun_uniform() if lecun else orthogonal(self.out_scale)
         for i, w in enumerate(self.widths):
-            x = act(nn.Dense(w, kernel_init=orthogonal(math.sqrt(2.0)), name=f"hidden_{i}")(x))
-        return nn.Dense(self.out, kernel_init=orthogonal(self.out_scale), name="out")(x)
+            x = act(nn.Dense(w, kernel_init=hidden_init, name=f"hidden_{i}")(x))
+        return nn.Dense(self.out, kernel_init=out_init, name="out")(x)
 
 
-def option_mlps(num_options: int, widths, out: int, activation: str, out_scale: float = 1.0) -> nn.Module:
+def option_mlps(num_options: int, widths, out: int, activation: str, out_scale: float = 1.0,
+                kernel_init: str = "orthogonal") -> nn.Module:
     """K independent MLPs evaluated as one batched computation: x [B, in] -> [B, K, out]."""
     batched = nn.vmap(MLP, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=None, out_axes=1,
                       axis_size=num_options)
-    return batched(widths=tuple(widths), out=out, activation=activation, out_scale=out_scale)
+    return batched(widths=tuple(widths), out=out, activation=activation, out_scale=out_scale, kernel_init=kernel_init)
 
 
 class GaussianHead(NamedTuple):

@@ -30,13 +30,15 @@ class OptionCriticNetwork(nn.Module):
     activation: str = "tanh"
     critic_hidden: tuple[int, ...] = (64, 64)
     critic_activation: str = "tanh"
+    kernel_init: str = "orthogonal"
 
     def setup(self):
-        k = self.num_options
-        self.actors = option_mlps(k, self.hidden, 2 * self.action_size, self.activation, out_scale=0.01)
-        self.terminations = option_mlps(k, self.hidden, 1, self.activation)
-        self.master = MLP(self.hidden, k, self.activation, out_scale=0.01, name="master")
-        self.critic = MLP(self.critic_hidden, k, self.critic_activation, name="critic")
+        k, init = self.num_options, self.kernel_init
+        self.actors = option_mlps(k, self.hidden, 2 * self.action_size, self.activation, out_scale=0.01,
+                                  kernel_init=init)
+        self.terminations = option_mlps(k, self.hidden, 1, self.activation, kernel_init=init)
+        self.master = MLP(self.hidden, k, self.activation, out_scale=0.01, kernel_init=init, name="master")
+        self.critic = MLP(self.critic_hidden, k, self.critic_activation, kernel_init=init, name="critic")
 
     def __call__(self, obs):
         """(actor outputs [B, K, 2A], termination probabilities [B, K], master logits [B, K], Q [B, K])."""
@@ -55,7 +57,7 @@ def high_policy_probs(beta_prev: jax.Array, master_probs: jax.Array, prev_option
 def option_network(config, action_size: int) -> OptionCriticNetwork:
     return OptionCriticNetwork(action_size=action_size, num_options=config.num_options, hidden=tuple(config.hidden),
                                activation=config.actor_activation or "tanh", critic_hidden=tuple(config.critic_hidden),
-                               critic_activation=config.critic_activation)
+                               critic_activation=config.critic_activation, kernel_init=config.kernel_init)
 
 
 class OptionCriticAgent(PreviousOptionCarry):

@@ -18,13 +18,16 @@ class PPONetwork(nn.Module):
     critic_hidden: tuple[int, ...] = (64, 64)
     critic_activation: str = "tanh"
     state_dependent_std: bool = True
+    kernel_init: str = "orthogonal"
 
     def setup(self):
         outputs = (2 if self.state_dependent_std else 1) * self.action_size
-        self.policy = MLP(self.hidden, outputs, self.activation, out_scale=0.01, name="policy")
-        self.value = MLP(self.critic_hidden, 1, self.critic_activation, name="value")
+        self.policy = MLP(self.hidden, outputs, self.activation, out_scale=0.01, kernel_init=self.kernel_init,
+                          name="policy")
+        self.value = MLP(self.critic_hidden, 1, self.critic_activation, kernel_init=self.kernel_init, name="value")
         if not self.state_dependent_std:
-            # Brax's default: a raw std parameter initialised to 1 (std = softplus(1) + 1e-3).
+            # A raw std parameter initialised to 1 (std = softplus(1) + 1e-3), like Brax's 'normal'
+            # policy (its default tanh-normal policy takes the std from the network instead).
             self.std_param = self.param("std_param", nn.initializers.ones, (self.action_size,))
 
     def __call__(self, obs):
@@ -89,5 +92,5 @@ def make_ppo_agent(config, obs_size: int, action_size: int) -> PPOAgent:
     network = PPONetwork(action_size=action_size, hidden=tuple(config.hidden),
                          activation=config.actor_activation or "tanh", critic_hidden=tuple(config.critic_hidden),
                          critic_activation=config.critic_activation,
-                         state_dependent_std=config.state_dependent_std)
+                         state_dependent_std=config.state_dependent_std, kernel_init=config.kernel_init)
     return PPOAgent(network=network, head=GaussianHead(squash=config.squash_actions), obs_size=obs_size)
