@@ -78,6 +78,11 @@ def ours_record(args) -> dict:
 
 
 def run_brax(args, seed: int) -> dict:
+    return train_brax(args.env, brax_settings(args), seed)
+
+
+def train_brax(env: str, settings: dict, seed: int) -> dict:
+    """Brax's own PPO trainer on our registry's `env` with Brax keyword arguments `settings`."""
     from benchmarks import brax_compat
 
     brax_compat.install()
@@ -94,27 +99,45 @@ def run_brax(args, seed: int) -> dict:
         if "training/sps" in metrics:
             sps.append(float(metrics["training/sps"]))
 
-    brax_ppo.train(environment=make_env(args.env), seed=seed, progress_fn=progress, **brax_settings(args))
+    brax_ppo.train(environment=make_env(env), seed=seed, progress_fn=progress, **settings)
     # Brax's first two epochs include its (double) compile: steady SPS is from the third on.
     steady = sps[2:] or sps[-1:]
     return {"curve": curve, "sps_per_epoch": sps, "sps_steady": float(np.median(steady)),
             "wall_s": round(time.perf_counter() - t0, 2)}
 
 
+def brax_settings_for(config, evals: int, eval_envs: int) -> dict:
+    """The Brax PPO keyword arguments that train what `config` (a `presets.brax_ppo` config)
+    trains: Brax's unroll_length is our GAE horizon, its batch_size the unrolls per minibatch."""
+    hp, horizon = config.hparams, config.gae_horizon or config.unroll_length
+    return dict(num_timesteps=config.total_steps, num_evals=evals + 1, reward_scaling=hp.reward_scaling,
+                episode_length=config.episode_length, normalize_observations=config.normalize_observations,
+                action_repeat=config.action_repeat, unroll_length=horizon, num_minibatches=config.num_minibatches,
+                num_updates_per_batch=config.num_epochs, discounting=hp.discount, learning_rate=hp.learning_rate,
+                entropy_cost=hp.action_entropy_coef, num_envs=config.num_envs,
+                batch_size=config.num_envs * config.unroll_length // (config.num_minibatches * horizon),
+                num_eval_envs=eval_envs)
+
+
 def run_ours(args, seed: int) -> dict:
+    return train_ours(our_config(args, seed), args.eval_envs, seed)
+
+
+def train_ours(config, eval_envs: int, seed: int) -> dict:
+    """Our engine on `config` (one seed), a Brax-style eval (`eval_envs` stochastic episodes)
+    after every chunk: the eval curve, SPS per chunk, compile and wall time."""
     import jax
 
     from o2v_jax.engine import make_train
     from o2v_jax.evaluate import episode_rollout
 
-    config = our_config(args, seed)
     trainer = make_train(config)
     t0 = time.perf_counter()
     state = jax.jit(trainer.init)(jax.random.PRNGKey(seed))
     chunk = jax.jit(trainer.train_chunk, donate_argnums=() if jax.default_backend() == "cpu" else (0,))
     chunk = chunk.lower(state).compile()
     compile_s = time.perf_counter() - t0
-    rollout = jax.jit(episode_rollout(trainer, args.eval_envs, deterministic=False))
+    rollout = jax.jit(episode_rollout(trainer, eval_envs, deterministic=False))
     eval_key = jax.random.PRNGKey(10_000 + seed)
     steps_per_chunk = config.chunk_iterations * config.steps_per_iteration
 
@@ -227,7 +250,7 @@ def save(record: dict, out: Path) -> None:
         write_report(record, out)
 
 
-def main(argv=None) -> int:
+def build_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m benchmarks.brax_parity", description=__doc__.splitlines()[0])
     p.add_argument("--env", default="ant")
     p.add_argument("--steps", type=int, default=60_000_000)
@@ -243,7 +266,11 @@ def main(argv=None) -> int:
     p.add_argument("--ours-set", action="append", default=[], metavar="FIELD=VALUE",
                    help="change one TrainConfig field of ours (repeatable), e.g. kernel_init=orthogonal")
     p.add_argument("--out", default="benchmarks/results/brax_parity.json")
-    args = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = build_args(argv)
     if (args.batch_size * args.num_minibatches) % args.num_envs:
         print("error: batch_size * num_minibatches must be a multiple of num_envs (Brax's rule)", file=sys.stderr)
         return 2

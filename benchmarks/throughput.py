@@ -98,14 +98,16 @@ def measure_env(env_name: str, num_envs: int, steps: int, random_actions: bool, 
                program_bytes(compiled), ms_per_batched_step=round(1e3 * np.median(times) / steps, 3))
 
 
-def measure_ours(algo: str, env_name: str, num_envs: int, num_options: int, num_seeds: int, sizes: dict) -> dict:
+def measure_ours(algo: str, env_name: str, num_envs: int, num_options: int, num_seeds: int, sizes: dict,
+                 breakdown: bool = False, brax_networks: bool = False) -> dict:
     import jax
 
     from o2v_jax import presets
     from o2v_jax.engine import make_train
     from o2v_jax.run import seed_keys
 
-    config = presets.preset(env_name, accelerator=True)  # Brax-scale settings whatever the device
+    # Brax-scale settings whatever the device; brax_networks: `--preset brax` (Brax's PPO networks)
+    config = presets.brax_ppo(env_name) if brax_networks else presets.preset(env_name, accelerator=True)
     unroll = config.unroll_length
     config = replace(config, algo=algo, num_envs=num_envs, num_options=num_options, num_seeds=num_seeds,
                      iterations_per_chunk=sizes["chunk_iterations"],
@@ -127,9 +129,29 @@ def measure_ours(algo: str, env_name: str, num_envs: int, num_options: int, num_
         jax.block_until_ready(metrics)
         times.append(time.perf_counter() - t)
     overall = per_chunk * len(times) / (time.perf_counter() - t0)
-    return row(f"ours_{algo}", algo, env_name, num_envs, num_options if algo != "ppo" else 0, num_seeds, compile_s,
+    iteration_ms = 1e3 * np.median(times[1:] or times) / config.chunk_iterations
+    extra = {"rollout_ms": None, "iteration_ms": round(iteration_ms, 3)}
+    if breakdown:
+        extra["rollout_ms"] = round(rollout_ms(trainer, state), 3)
+    return row(f"ours_{algo}" + ("_braxnet" if brax_networks else ""), algo, env_name, num_envs, num_options if algo != "ppo" else 0, num_seeds, compile_s,
                per_chunk / np.median(times[1:] or times), overall, mem, init_s=round(t_init, 2),
-               unroll_length=unroll, first_chunk_s=round(times[0], 3))
+               unroll_length=unroll, first_chunk_s=round(times[0], 3), **extra)
+
+
+def rollout_ms(trainer, state, repeats: int = 5) -> float:
+    """Milliseconds of one iteration's rollout alone (unroll_length env + policy steps, seeds
+    vmapped): the rest of an iteration (targets, epochs of minibatch updates) is the update."""
+    import jax
+
+    keys = jax.vmap(lambda k: jax.random.split(k, repeats))(state.key)  # [S, repeats, 2]
+    roll = jax.jit(jax.vmap(lambda s, k: trainer.rollout(s, k)[1].reward))
+    jax.block_until_ready(roll(state, keys[:, 0]))
+    times = []
+    for i in range(1, repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(roll(state, keys[:, i]))
+        times.append(time.perf_counter() - t)
+    return 1e3 * float(np.median(times))
 
 
 def measure_brax(env_name: str, num_envs: int, sizes: dict) -> dict:
@@ -172,8 +194,9 @@ def run_sweeps(args, sizes, out_dir: Path) -> list[dict]:
     rows = []
 
     def add(r):
-        print(json.dumps({k: r[k] for k in ("name", "num_envs", "num_options", "num_seeds", "compile_s",
-                                             "sps_steady", "sps_overall", "peak_mem_bytes")}), flush=True)
+        print(json.dumps({k: r.get(k) for k in ("name", "num_envs", "num_options", "num_seeds", "compile_s",
+                                                 "sps_steady", "sps_overall", "peak_mem_bytes", "iteration_ms",
+                                                 "rollout_ms")}), flush=True)
         rows.append(r)
         write([r], out_dir)  # row by row: a call cut off by its time limit keeps what it measured
 
@@ -184,7 +207,8 @@ def run_sweeps(args, sizes, out_dir: Path) -> list[dict]:
         if not args.no_brax:
             add(measure_brax(env, base, sizes))
         for algo in ("ppo", "o2v", "dac"):
-            add(measure_ours(algo, env, base, 4, 1, sizes))
+            add(measure_ours(algo, env, base, 4, 1, sizes, breakdown=True))
+        add(measure_ours("ppo", env, base, 4, 1, sizes, breakdown=True, brax_networks=True))
     if "envs" in args.sweep:
         for n in sizes["envs"]:
             add(measure_env(env, n, steps, random_actions=True))
@@ -211,15 +235,20 @@ def write(rows: list[dict], out_dir: Path) -> Path:
     merged.update({key(r): r for r in rows})
     table = sorted(merged.values(), key=lambda r: (r["env"], r["name"], r["num_envs"], r["num_options"], r["num_seeds"]))
     path.write_text(json.dumps(table, indent=1))
-    lines = ["| name | env | envs | K | seeds | compile s | steady SPS | overall SPS | program MB |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| name | env | envs | K | seeds | compile s | steady SPS | overall SPS | program MB | ms/iter | rollout ms |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in table:
         mem = "" if r["peak_mem_bytes"] is None else f"{r['peak_mem_bytes'] / 2**20:,.0f}"
         lines.append(f"| {r['name']} | {r['env']} | {r['num_envs']} | {r['num_options']} | {r['num_seeds']} | "
-                     f"{r['compile_s']:.1f} | {r['sps_steady']:,.0f} | {r['sps_overall']:,.0f} | {mem} |")
+                     f"{r['compile_s']:.1f} | {r['sps_steady']:,.0f} | {r['sps_overall']:,.0f} | {mem} | "
+                     f"{_ms(r.get('iteration_ms'))} | {_ms(r.get('rollout_ms'))} |")
     path.with_suffix(".md").write_text(f"Device: {rows[0]['device']}, jax {rows[0]['jax_version']}\n\n"
                                        + "\n".join(lines) + "\n")
     return path
+
+
+def _ms(value) -> str:
+    return "" if value is None else f"{value:.1f}"
 
 
 def plot(path: Path) -> None:

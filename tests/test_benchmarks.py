@@ -76,3 +76,12 @@ def test_parity_overrides_parse_by_field_type_and_reject_unknown_fields():
     for bad in (["nope=1"], ["num_epochs"], ["state_dependent_std=yes"], ["seed=3"]):
         with pytest.raises(ConfigError):
             parse_overrides(bad)
+
+
+def test_brax_settings_for_our_brax_preset_are_the_parity_settings():
+    """brax_scale gives Brax's trainer the settings translated from our preset; on ant they must be
+    exactly the settings the parity benchmark states by hand (Brax's published ant PPO)."""
+    from benchmarks.brax_parity import brax_settings, brax_settings_for, build_args, our_config
+
+    args = build_args([])
+    assert brax_settings_for(our_config(args, 0), args.evals, args.eval_envs) == brax_settings(args)

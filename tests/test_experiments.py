@@ -36,3 +36,36 @@ def test_mean_and_standard_error():
     s = mean_se([1.0, 2.0, 3.0, None])
     assert s["mean"] == 2.0 and s["n"] == 3
     assert s["se"] == pytest.approx(1.0 / 3 ** 0.5)
+
+
+def _run(final, sps):
+    return {"curve": [{"step": 0, "eval_return": 0.0}, {"step": 10, "eval_return": final}], "sps_steady": sps}
+
+
+def test_brax_scale_summary_and_continuation(tmp_path):
+    from experiments import brax_scale
+
+    results = {"ant": {"o2v": {"seed_0": _run(1000.0, 5.0), "seed_1": _run(2000.0, 7.0), "seed_2": _run(3000.0, 6.0)},
+                       "brax": {"seed_0": _run(4000.0, 9.0)}}}
+    s = brax_scale.summarize(results)["ant"]
+    assert s["o2v"] == {"mean": 2000.0, "se": pytest.approx(1000.0 / 3 ** 0.5), "n": 3, "sps_steady": 6.0}
+    assert s["brax"]["se"] is None and s["brax"]["n"] == 1
+    out = tmp_path / "scale.json"
+    brax_scale.save({"device": "H100", "steps": {"ant": 60}, "versions": {}, "results": results}, out)
+    assert brax_scale.load(out, "H100", {"ant": 60})["results"] == results  # same device and steps: continue
+    assert brax_scale.load(out, "H100", {"ant": 30})["results"] == {}  # another budget: run again
+    assert brax_scale.load(out, "H200", {"ant": 60})["results"] == {}  # another device: start afresh
+
+
+def test_brax_scale_steps_and_configs():
+    from experiments import brax_scale
+
+    assert brax_scale.parse_steps(["halfcheetah=1000"])["halfcheetah"] == 1000
+    for bad in (["walker2d=5"], ["ant=lots"], ["ant"]):
+        with pytest.raises(ValueError):
+            brax_scale.parse_steps(bad)
+    o2v, ppo = (brax_scale.run_config("humanoid", a, 50_000_000, 0) for a in ("o2v", "ppo"))
+    assert (o2v.algo, ppo.algo, ppo.kernel_init) == ("o2v", "ppo", "lecun_uniform")
+    assert (o2v.num_envs, o2v.unroll_length, o2v.hparams) == (ppo.num_envs, ppo.unroll_length, ppo.hparams)
+    # 50M / (2048 envs x 160 steps) -> 153 iterations, 15 per chunk -> 11 chunks (eval points)
+    assert (ppo.num_iterations, ppo.chunk_iterations, ppo.num_chunks) == (153, 15, 11)

@@ -1,0 +1,176 @@
+"""Brax scale on the GPU: ant, halfcheetah and humanoid with thousands of envs and tens of
+millions of steps, for o2v, our ppo and Brax's own PPO.
+
+    python -m experiments.brax_scale                                  # all envs x algos, 1 seed
+    python -m experiments.brax_scale --envs ant --algos o2v brax --seeds 3
+    python -m experiments.brax_scale --steps halfcheetah=10000000     # another budget for one env
+    python -m experiments.brax_scale --report                         # README table from the JSON
+
+Settings come from one place, `o2v_jax.presets`: our ppo is `--preset brax` (Brax's networks and
+its published per-task PPO settings), Brax's trainer gets the same settings translated by
+`benchmarks.brax_parity.brax_settings_for`, and o2v runs its GPU preset (same sizes, envs and
+hyperparameters, the option agent). Every run is one process-local training of one seed with a
+Brax-style evaluation (128 stochastic episodes) at 10 points; experiments/results/brax_scale.json
+is rewritten after every run, and runs already there with the same steps and device are
+skipped, so a call cut off by its time limit loses only the run it was in.
+
+Default budgets fit one run per 10-minute GPU call on an H100 (raw MJX stepping per batched
+step: ant 3.0 ms at 4096 envs, halfcheetah ~25 ms): ant 60M, humanoid 50M, halfcheetah 20M
+(Brax's halfcheetah setting is 50M: about 20 minutes of physics alone).
+"""
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).parent
+RESULTS = HERE / "results" / "brax_scale.json"
+ENVS = ("ant", "halfcheetah", "humanoid")
+ALGOS = ("o2v", "ppo", "brax")
+DEFAULT_STEPS = {"ant": 60_000_000, "halfcheetah": 20_000_000, "humanoid": 50_000_000}
+EVALS, EVAL_ENVS = 10, 128
+
+
+def run_config(env: str, algo: str, steps: int, seed: int):
+    """Our TrainConfig for (env, algo); for "brax" the config whose settings Brax's trainer gets."""
+    from o2v_jax import presets
+
+    base = presets.preset(env, accelerator=True) if algo == "o2v" else presets.brax_ppo(env)
+    config = replace(base, total_steps=steps, seed=seed)
+    return replace(config, iterations_per_chunk=max(1, config.num_iterations // EVALS))
+
+
+def run_one(env: str, algo: str, steps: int, seed: int) -> dict:
+    from benchmarks.brax_parity import brax_settings_for, train_brax, train_ours
+
+    config = run_config(env, algo, steps, seed)
+    if algo == "brax":
+        return train_brax(env, brax_settings_for(config, EVALS, EVAL_ENVS), seed)
+    return train_ours(config, EVAL_ENVS, seed)
+
+
+def summarize(results: dict) -> dict:
+    """{env: {algo: final eval return mean / s.e. / n, median steady SPS}} over seeds."""
+    out = {}
+    for env, algos in results.items():
+        for algo, seeds in algos.items():
+            finals = [r["curve"][-1]["eval_return"] for r in seeds.values()]
+            if not finals:
+                continue
+            n = len(finals)
+            se = float(np.std(finals, ddof=1) / np.sqrt(n)) if n > 1 else None
+            out.setdefault(env, {})[algo] = {"mean": float(np.mean(finals)), "se": se, "n": n,
+                                             "sps_steady": float(np.median([r["sps_steady"] for r in seeds.values()]))}
+    return out
+
+
+def load(path: Path, device: str, steps: dict) -> dict:
+    """The earlier record when it ran on this device; each env's runs kept only at the same steps."""
+    record = {"device": device, "steps": {}, "versions": {}, "results": {}}
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            old = None
+        if old and old.get("device") == device:
+            for env, runs in old.get("results", {}).items():
+                if old["steps"].get(env) == steps.get(env, old["steps"].get(env)):
+                    record["results"][env] = runs
+                    record["steps"][env] = old["steps"][env]
+    return record
+
+
+def save(record: dict, path: Path) -> None:
+    record["summary"] = summarize(record["results"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(record, indent=1))
+
+
+def report(record: dict, readme: Path) -> None:
+    lines = [f"Device: {record['device']}. Final = stochastic eval return (128 episodes) at the end, "
+             "mean ± s.e. over seeds (n); SPS = steady training env steps per second.", "",
+             "| env | steps | o2v | ppo (ours) | Brax PPO | o2v SPS | ppo SPS | Brax SPS |", "|---|---|---|---|---|---|---|---|"]
+    for env, algos in record.get("summary", {}).items():
+        def cell(a, key="mean"):
+            s = algos.get(a)
+            if s is None:
+                return ""
+            if key == "sps_steady":
+                return f"{s[key]:,.0f}"
+            return f"{s['mean']:.0f}" + (f" ± {s['se']:.0f}" if s["se"] is not None else "") + f" ({s['n']})"
+        lines.append(f"| {env} | {record['steps'][env]:,} | {cell('o2v')} | {cell('ppo')} | {cell('brax')} | "
+                     f"{cell('o2v', 'sps_steady')} | {cell('ppo', 'sps_steady')} | {cell('brax', 'sps_steady')} |")
+    start, end = "<!-- RESULTS:brax_scale -->", "<!-- /RESULTS:brax_scale -->"
+    text = readme.read_text()
+    if start not in text:
+        raise SystemExit(f"{readme} has no {start} marker")
+    head, rest = text.split(start, 1)
+    readme.write_text(head + start + "\n" + "\n".join(lines) + "\n" + end + rest.split(end, 1)[1])
+
+
+def parse_steps(items: list[str]) -> dict:
+    steps = dict(DEFAULT_STEPS)
+    for item in items:
+        env, sep, value = item.partition("=")
+        if not sep or env not in DEFAULT_STEPS or not value.isdigit():
+            raise ValueError(f"--steps takes ENV=STEPS with ENV in {', '.join(ENVS)}, got {item!r}")
+        steps[env] = int(value)
+    return steps
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.brax_scale", description=__doc__.splitlines()[0])
+    p.add_argument("--envs", nargs="+", choices=ENVS, default=list(ENVS))
+    p.add_argument("--algos", nargs="+", choices=ALGOS, default=list(ALGOS))
+    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--steps", nargs="*", default=[], metavar="ENV=STEPS")
+    p.add_argument("--out", default=str(RESULTS))
+    p.add_argument("--report", action="store_true", help="only rebuild the README table from --out")
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    if args.report:
+        report(json.loads(out.read_text()), HERE / "README.md")
+        return 0
+    try:
+        steps = parse_steps(args.steps)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    from o2v_jax.config import ConfigError, validate
+
+    try:
+        for env in args.envs:
+            for algo in args.algos:
+                validate(run_config(env, algo, steps[env], 0))
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    import jax
+
+    from benchmarks.brax_parity import versions
+
+    record = load(out, jax.devices()[0].device_kind, steps)
+    record["versions"] = versions()
+    for seed in range(args.seeds):
+        for env in args.envs:
+            for algo in args.algos:
+                runs = record["results"].setdefault(env, {}).setdefault(algo, {})
+                if f"seed_{seed}" in runs:
+                    continue
+                record["steps"][env] = steps[env]
+                r = run_one(env, algo, steps[env], seed)
+                runs[f"seed_{seed}"] = r
+                print(f"{env} {algo} seed {seed}: final eval return {r['curve'][-1]['eval_return']:.1f}, "
+                      f"steady SPS {r['sps_steady']:,.0f}, wall {r['wall_s']:.0f}s", flush=True)
+                save(record, out)
+    save(record, out)
+    print(json.dumps(record["summary"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
