@@ -44,11 +44,20 @@ def test_cli_tiny_run_writes_its_files(tmp_path):
         (["--hidden", "64,x"], "--hidden must be comma-separated integers"),
     ],
 )
-def test_bad_input_fails_fast_with_one_line(args, message):
-    proc = run_cli(*args, "--out", "/nonexistent/never-written")
+def test_bad_input_fails_fast_with_one_line(args, message, capsys):
+    # In-process (a subprocess per case costs ~8 s of imports); the real process is checked below.
+    from o2v_jax.train import main
+
+    assert main([*args, "--out", "/nonexistent/never-written"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.strip().count("\n") == 0
+
+
+def test_bad_input_from_the_real_command_exits_2_with_one_line_and_no_traceback():
+    proc = run_cli("--env", "antt", "--out", "/nonexistent/never-written")
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
-    assert message in proc.stderr
+    assert "unknown env 'antt'; valid: ant," in proc.stderr
     assert proc.stderr.strip().count("\n") == 0
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from o2v_jax.envs import ENV_NAMES, make_env, wrap_for_training
+from o2v_jax.envs import ENV_NAMES, make_env, observation_size, wrap_for_training
 from o2v_jax.envs.registry import BRAX_MJX
 from o2v_jax.envs.toy import GOALS, PointGoals
 
@@ -26,7 +26,8 @@ def test_paper_tasks_resolve_to_brax_mjx_envs():
     assert set(BRAX_MJX) | {"swimmer"} == PAPER_TASKS
     assert set(BRAX_MJX) <= set(brax_envs._envs)
     swimmer = make_env("swimmer")
-    assert swimmer.backend == "mjx" and swimmer.observation_size == 8 and swimmer.action_size == 2
+    # observation_size: an abstract reset (Brax's own property runs a real one: 24 s on CPU)
+    assert swimmer.backend == "mjx" and observation_size(swimmer) == 8 and swimmer.action_size == 2
 
 
 def test_swimmer_fluid_forces_match_mujoco_c():
