@@ -131,3 +131,30 @@ class O2VTest(parameterized.TestCase):
         m = agent.rollout_metrics({"option": option, "prev_option": prev, "is_first": first})
         np.testing.assert_allclose(m["option_duration"], 3.0)
         np.testing.assert_allclose([m[f"option_usage_{k}"] for k in range(K)], [0, 2 / 6, 4 / 6, 0], rtol=1e-6)
+
+
+def test_option_attention_is_flax_attention_over_broadcast_embeddings():
+    """The encoder's attention projects the K embeddings once; flax's MultiHeadDotProductAttention
+    fed the embeddings broadcast to every row is the reference: same parameters from the same
+    key, same output, same gradients (2 heads, so the head split is exercised)."""
+    import flax.linen as nn
+
+    from o2v_jax.agents.o2v import OptionAttention
+
+    b, q, k, d, heads = 7, 2, 5, 12, 2
+    query = jax.random.normal(jax.random.PRNGKey(0), (b, q, d))
+    emb = jax.random.normal(jax.random.PRNGKey(1), (k, d))
+    ours = OptionAttention(num_heads=heads, features=d)
+    ref = nn.MultiHeadDotProductAttention(num_heads=heads, qkv_features=d, out_features=d)
+    wide = lambda e: jnp.broadcast_to(e, (b, k, d))
+    params = ours.init(jax.random.PRNGKey(2), query, emb)
+    chex.assert_trees_all_equal(params, ref.init(jax.random.PRNGKey(2), query, wide(emb)))
+    np.testing.assert_allclose(ours.apply(params, query, emb), ref.apply(params, query, wide(emb)), atol=1e-5)
+    g_ours = jax.grad(lambda p, e: jnp.sum(jnp.sin(ours.apply(p, query, e))), argnums=(0, 1))(params, emb)
+    g_ref = jax.grad(lambda p, e: jnp.sum(jnp.sin(ref.apply(p, query, wide(e)))), argnums=(0, 1))(params, emb)
+    chex.assert_trees_all_close(g_ours, g_ref, atol=1e-5)
+    # With dropout, one mask is shared by every row and head (flax's broadcast_dropout).
+    drop = OptionAttention(num_heads=heads, features=d, dropout_rate=0.5)
+    out = drop.apply(params, jnp.broadcast_to(query[:1], (b, q, d)), emb, deterministic=False,
+                     rngs={"dropout": jax.random.PRNGKey(3)})
+    np.testing.assert_allclose(out, jnp.broadcast_to(out[:1], out.shape), atol=1e-6)

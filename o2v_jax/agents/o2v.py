@@ -7,6 +7,7 @@ taken against Vbar[s_t, o_{t-1}], the action policy's against Q_O[s_t, o_t]; bot
 from Vbar[s_{t+1}, o_t].
 """
 
+import functools
 from dataclasses import dataclass
 
 import flax.linen as nn
@@ -21,6 +22,36 @@ from o2v_jax.agents.init import orthogonal
 from o2v_jax.config import HParams, TrainConfig
 
 MIN_STD = 1e-3
+
+
+class OptionAttention(nn.Module):
+    """Multi-head attention of queries [B, Q, d] over the K option embeddings [K, d].
+
+    The parameters are those of `nn.MultiHeadDotProductAttention(num_heads, qkv_features=d,
+    out_features=d)` (same names, shapes and init), and so is the output; but the keys and values
+    are the same K embeddings for every row, so they are projected once ([K, H, d/H]) instead of
+    once per row of the batch ([B, K, H, d/H]): B-fold less work and memory in the key/value
+    projections and their gradients, which grow with K.
+    """
+
+    num_heads: int
+    features: int
+    dropout_rate: float = 0.0
+
+    @nn.compact
+    def __call__(self, query, embeddings, deterministic: bool = True):
+        head_dim = self.features // self.num_heads
+        dense = functools.partial(nn.DenseGeneral, axis=-1, features=(self.num_heads, head_dim))
+        q = dense(name="query")(query)  # [B, Q, H, dh]
+        k = dense(name="key")(embeddings)  # [K, H, dh]
+        v = dense(name="value")(embeddings)  # [K, H, dh]
+        q = q / jnp.sqrt(head_dim).astype(q.dtype)
+        weights = jax.nn.softmax(jnp.einsum("bqhd,khd->bhqk", q, k), axis=-1)  # [B, H, Q, K]
+        if self.dropout_rate > 0.0 and not deterministic:
+            # As flax's broadcast_dropout: one mask for every row and head.
+            weights = nn.Dropout(self.dropout_rate, broadcast_dims=(0, 1))(weights, deterministic=False)
+        out = jnp.einsum("bhqk,khd->bqhd", weights, v)  # [B, Q, H, dh]
+        return nn.DenseGeneral(features=self.features, axis=(-2, -1), name="out")(out)
 
 
 class O2VNetwork(nn.Module):
@@ -42,9 +73,8 @@ class O2VNetwork(nn.Module):
         self.option_embeddings = self.param("option_embeddings", orthogonal(), (k, d))
         self.state_token = nn.Dense(d, name="state_token")
         self.state_norm = nn.LayerNorm(name="state_norm")
-        self.attention = nn.MultiHeadDotProductAttention(
-            num_heads=self.num_heads, qkv_features=d, out_features=d, dropout_rate=self.dropout, name="attention"
-        )
+        self.attention = OptionAttention(num_heads=self.num_heads, features=d, dropout_rate=self.dropout,
+                                         name="attention")
         self.attn_dropout = nn.Dropout(self.dropout)
         self.attn_norm = nn.LayerNorm(name="attn_norm")
         self.ff_in = nn.Dense(self.ff_dim, name="ff_in")
@@ -69,8 +99,7 @@ class O2VNetwork(nn.Module):
         """Logits [B, K] of P(o_t | s_t, o_{t-1}); the first-step head where is_first [B]."""
         token = self.state_norm(nn.relu(self.state_token(obs)))  # [B, d]
         query = jnp.stack([token, self._embed(prev_option, detach=False)], axis=1)  # [B, 2, d]
-        keys = jnp.broadcast_to(self.option_embeddings, (obs.shape[0],) + self.option_embeddings.shape)  # [B, K, d]
-        attended = self.attention(query, keys, keys, deterministic=deterministic)
+        attended = self.attention(query, self.option_embeddings, deterministic=deterministic)  # [B, 2, d]
         x = self.attn_norm(query + self.attn_dropout(attended, deterministic=deterministic))
         ff = self.ff_out(nn.relu(self.ff_in(x)))
         x = self.out_norm(self.ff_norm(x + self.ff_dropout(ff, deterministic=deterministic)))
