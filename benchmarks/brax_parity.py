@@ -175,8 +175,9 @@ def summarize(results: dict, device: str, steps: int) -> dict:
 
 
 def write_report(record: dict, out: Path) -> None:
+    at30, at60 = (f"{min(m, record['steps']) / 1e6:g}M" for m in (30e6, 60e6))
     lines = [f"# Brax PPO parity: {record['env']}, {record['steps']:,} steps, {record['device']}", "",
-             "| trainer | seed | return @30M | return @60M | final return | steady SPS |", "|---|---|---|---|---|---|"]
+             f"| trainer | seed | return @{at30} | return @{at60} | final return | steady SPS |", "|---|---|---|---|---|---|"]
     for who in ("ours", "brax"):
         for seed, r in record["results"][who].items():
             c = r["curve"]
@@ -184,7 +185,7 @@ def write_report(record: dict, out: Path) -> None:
                          f"{return_at(c, min(60e6, record['steps'])):.1f} | {c[-1]['eval_return']:.1f} | "
                          f"{r['sps_steady']:,.0f} |")
     s = record["summary"]
-    lines += ["", f"ours / Brax (medians over seeds): return at 30M {s['return_ratio_30M']:.3f}, at 60M "
+    lines += ["", f"ours / Brax (medians over seeds): return at {at30} {s['return_ratio_30M']:.3f}, at {at60} "
                   f"{s['return_ratio_60M']:.3f}, steady SPS {s['sps_ratio']:.3f}"]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     try:
