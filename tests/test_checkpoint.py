@@ -168,12 +168,17 @@ def test_non_finite_parameters_stop_the_run_and_keep_the_last_good_checkpoint(tm
     assert host["step"] == 512 and all(bool(jnp.all(jnp.isfinite(p))) for p in jax.tree.leaves(state.params))
 
 
-def test_non_finite_loss_from_the_command_line_exits_3_with_one_line(tmp_path):
-    proc = run_cli("--env", "point_goals", "--total-steps", "1024", "--num-envs", "8", "--unroll-length", "16",
-                   "--num-minibatches", "2", "--iterations-per-chunk", "2", "--reward-scaling", "1e30",
-                   "--no-progress", "--no-tensorboard", "--out", str(tmp_path / "run"))
-    assert proc.returncode == 3, proc.stderr
-    assert "error: non-finite" in proc.stderr and "at step 256" in proc.stderr and "Traceback" not in proc.stderr
+def test_non_finite_loss_from_the_command_line_exits_3_with_one_line(tmp_path, capsys):
+    # The command's main in-process (the SIGINT test above runs the real process): TINY's shapes,
+    # so its programs are the ones this module has compiled already; reward scaling is a leaf.
+    from o2v_jax.train import main
+
+    code = main(["--env", "point_goals", "--total-steps", "1024", "--num-envs", "8", "--unroll-length", "16",
+                 "--num-minibatches", "2", "--iterations-per-chunk", "2", "--num-seeds", "2", "--reward-scaling",
+                 "1e30", "--no-progress", "--no-tensorboard", "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert code == 3, err
+    assert "error: non-finite" in err and "at step 256" in err and err.strip().count("\n") == 0
 
 
 def test_tensorboard_events_are_written_beside_metrics(finished_run):

@@ -3,6 +3,7 @@ from dataclasses import replace
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from o2v_jax.config import HParams, TrainConfig
 from o2v_jax.engine import make_train
@@ -30,22 +31,28 @@ def test_update_step_compiles_once():
     assert finite(state.params)
 
 
-def test_alternating_update_mode_runs_and_differs_from_joint():
-    key = jax.random.PRNGKey(1)
-    out = {}
-    for mode in ("joint", "alternating"):
-        trainer = make_train(replace(TINY, update_mode=mode))
-        state, metrics = jax.jit(trainer.train)(key)
-        assert finite(state.params)
-        out[mode] = state.params["params"]["option_embeddings"]
-    assert float(jnp.abs(out["joint"] - out["alternating"]).max()) > 1e-6
+SEED_KEYS = jax.random.split(jax.random.PRNGKey(2), 2)
 
 
-def test_vmapped_seeds_match_single_runs():
+@pytest.fixture(scope="module")
+def single_run():
+    """TINY trained from SEED_KEYS[1] (joint updates): shared by two tests, one compile."""
+    state, _ = jax.jit(make_train(TINY).train)(SEED_KEYS[1])
+    return state
+
+
+def test_alternating_update_mode_runs_and_differs_from_joint(single_run):
+    trainer = make_train(replace(TINY, update_mode="alternating"))
+    state, _ = jax.jit(trainer.train)(SEED_KEYS[1])
+    assert finite(state.params) and finite(single_run.params)
+    joint, alternating = (s.params["params"]["option_embeddings"] for s in (single_run, state))
+    assert float(jnp.abs(joint - alternating).max()) > 1e-6
+
+
+def test_vmapped_seeds_match_single_runs(single_run):
     trainer = make_train(TINY)
-    keys = jax.random.split(jax.random.PRNGKey(2), 2)
-    both, _ = jax.jit(jax.vmap(trainer.train))(keys)
-    one, _ = jax.jit(trainer.train)(keys[1])
+    both, _ = jax.jit(jax.vmap(trainer.train))(SEED_KEYS)
+    one = single_run
     for a, b in zip(jax.tree.leaves(both.params), jax.tree.leaves(one.params)):
         np.testing.assert_allclose(a[1], b, rtol=2e-4, atol=2e-5)
     diff = jax.tree.map(lambda x: float(jnp.abs(x[0] - x[1]).max()), both.params)
