@@ -24,24 +24,25 @@ import numpy as np
 
 
 def brax_settings(args) -> dict:
-    """Brax's published ant PPO settings (brax/training/learner), with the sizes of `args`."""
-    return dict(num_timesteps=args.steps, num_evals=args.evals + 1, reward_scaling=10.0, episode_length=args.episode_length,
-                normalize_observations=True, action_repeat=1, unroll_length=args.unroll_length,
-                num_minibatches=args.num_minibatches, num_updates_per_batch=4, discounting=0.97,
-                learning_rate=3e-4, entropy_cost=1e-2, num_envs=args.num_envs, batch_size=args.batch_size,
-                num_eval_envs=args.eval_envs)
+    """Brax's PPO keyword arguments for `args`: the env's `--preset brax` settings (Brax's
+    published ones) with the sizes of `args`, translated once by `brax_settings_for`."""
+    return brax_settings_for(preset_config(args, 0), args.evals, args.eval_envs)
 
 
-def our_config(args, seed: int):
+def preset_config(args, seed: int):
+    """`presets.brax_ppo(env)` with the sizes of `args`: what both trainers are set to train."""
     from o2v_jax import presets
 
     steps_per_env = args.batch_size * args.num_minibatches * args.unroll_length // args.num_envs
     config = replace(presets.brax_ppo(args.env), num_envs=args.num_envs, unroll_length=steps_per_env,
                      num_minibatches=args.num_minibatches, gae_horizon=args.unroll_length,
-                     episode_length=args.episode_length,
-                     total_steps=args.steps, seed=seed)
-    config = replace(config, **parse_overrides(args.ours_set))
+                     episode_length=args.episode_length, total_steps=args.steps, seed=seed)
     return replace(config, iterations_per_chunk=max(1, config.num_iterations // args.evals))
+
+
+def our_config(args, seed: int):
+    """The preset config with the `--ours-set` changes (ablations touch ours, never Brax's)."""
+    return replace(preset_config(args, seed), **parse_overrides(args.ours_set))
 
 
 def parse_overrides(items: list[str]) -> dict:

@@ -133,7 +133,8 @@ def measure_ours(algo: str, env_name: str, num_envs: int, num_options: int, num_
     extra = {"rollout_ms": None, "iteration_ms": round(iteration_ms, 3)}
     if breakdown:
         extra["rollout_ms"] = round(rollout_ms(trainer, state), 3)
-    return row(f"ours_{algo}" + ("_braxnet" if brax_networks else ""), algo, env_name, num_envs, num_options if algo != "ppo" else 0, num_seeds, compile_s,
+    name = f"ours_{algo}" + ("_braxnet" if brax_networks else "")
+    return row(name, algo, env_name, num_envs, num_options if algo != "ppo" else 0, num_seeds, compile_s,
                per_chunk / np.median(times[1:] or times), overall, mem, init_s=round(t_init, 2),
                unroll_length=unroll, first_chunk_s=round(times[0], 3), **extra)
 

@@ -78,7 +78,7 @@ def load(path: Path, device: str, steps: dict) -> dict:
             old = None
         if old and old.get("device") == device:
             for env, runs in old.get("results", {}).items():
-                if old["steps"].get(env) == steps.get(env, old["steps"].get(env)):
+                if old["steps"].get(env) == steps.get(env):
                     record["results"][env] = runs
                     record["steps"][env] = old["steps"][env]
     return record
@@ -94,16 +94,13 @@ def report(record: dict, readme: Path) -> None:
     lines = [f"Device: {record['device']}. Final = stochastic eval return (128 episodes) at the end, "
              "mean ± s.e. over seeds (n); SPS = steady training env steps per second.", "",
              "| env | steps | o2v | ppo (ours) | Brax PPO | o2v SPS | ppo SPS | Brax SPS |", "|---|---|---|---|---|---|---|---|"]
+    score = lambda s: "" if s is None else (f"{s['mean']:.0f}" + (f" ± {s['se']:.0f}" if s["se"] is not None else "")
+                                            + f" ({s['n']})")
+    speed = lambda s: "" if s is None else f"{s['sps_steady']:,.0f}"
     for env, algos in record.get("summary", {}).items():
-        def cell(a, key="mean"):
-            s = algos.get(a)
-            if s is None:
-                return ""
-            if key == "sps_steady":
-                return f"{s[key]:,.0f}"
-            return f"{s['mean']:.0f}" + (f" ± {s['se']:.0f}" if s["se"] is not None else "") + f" ({s['n']})"
-        lines.append(f"| {env} | {record['steps'][env]:,} | {cell('o2v')} | {cell('ppo')} | {cell('brax')} | "
-                     f"{cell('o2v', 'sps_steady')} | {cell('ppo', 'sps_steady')} | {cell('brax', 'sps_steady')} |")
+        row = [algos.get(a) for a in ("o2v", "ppo", "brax")]
+        lines.append(f"| {env} | {record['steps'][env]:,} | " + " | ".join(map(score, row)) + " | "
+                     + " | ".join(map(speed, row)) + " |")
     start, end = "<!-- RESULTS:brax_scale -->", "<!-- /RESULTS:brax_scale -->"
     text = readme.read_text()
     if start not in text:

@@ -78,10 +78,16 @@ def test_parity_overrides_parse_by_field_type_and_reject_unknown_fields():
             parse_overrides(bad)
 
 
-def test_brax_settings_for_our_brax_preset_are_the_parity_settings():
-    """brax_scale gives Brax's trainer the settings translated from our preset; on ant they must be
-    exactly the settings the parity benchmark states by hand (Brax's published ant PPO)."""
-    from benchmarks.brax_parity import brax_settings, brax_settings_for, build_args, our_config
+def test_brax_settings_for_our_brax_preset_are_brax_published_ant_settings():
+    """Brax's trainer gets our `--preset brax` config translated; on ant that must be Brax's
+    published ant PPO settings (brax/training/learner), written out here by hand. Ablations of
+    ours (--ours-set) must leave Brax's settings alone."""
+    from benchmarks.brax_parity import brax_settings, build_args, our_config
 
-    args = build_args([])
-    assert brax_settings_for(our_config(args, 0), args.evals, args.eval_envs) == brax_settings(args)
+    published = dict(num_timesteps=60_000_000, num_evals=11, reward_scaling=10.0, episode_length=1000,
+                     normalize_observations=True, action_repeat=1, unroll_length=5, num_minibatches=32,
+                     num_updates_per_batch=4, discounting=0.97, learning_rate=3e-4, entropy_cost=1e-2,
+                     num_envs=4096, batch_size=2048, num_eval_envs=128)
+    assert brax_settings(build_args([])) == published
+    ablation = build_args(["--ours-set", "num_epochs=8"])
+    assert brax_settings(ablation) == published and our_config(ablation, 0).num_epochs == 8

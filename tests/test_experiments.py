@@ -69,3 +69,18 @@ def test_brax_scale_steps_and_configs():
     assert (o2v.num_envs, o2v.unroll_length, o2v.hparams) == (ppo.num_envs, ppo.unroll_length, ppo.hparams)
     # 50M / (2048 envs x 160 steps) -> 153 iterations, 15 per chunk -> 11 chunks (eval points)
     assert (ppo.num_iterations, ppo.chunk_iterations, ppo.num_chunks) == (153, 15, 11)
+
+
+def test_brax_scale_report_table(tmp_path):
+    from experiments import brax_scale
+
+    readme = tmp_path / "README.md"
+    readme.write_text("head\n<!-- RESULTS:brax_scale -->\nold\n<!-- /RESULTS:brax_scale -->\ntail\n")
+    results = {"ant": {"o2v": {"seed_0": _run(1000.0, 5.0), "seed_1": _run(3000.0, 7.0)},
+                       "brax": {"seed_0": _run(4000.0, 900_000.0)}}}
+    record = {"device": "H100", "steps": {"ant": 60}, "results": results}
+    brax_scale.save(record, tmp_path / "r.json")
+    brax_scale.report(record, readme)
+    text = readme.read_text()
+    assert "| ant | 60 | 2000 ± 1000 (2) |  | 4000 (1) | 6 |  | 900,000 |" in text
+    assert text.startswith("head\n") and text.endswith("tail\n") and "old" not in text
