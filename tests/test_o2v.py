@@ -158,3 +158,19 @@ def test_option_attention_is_flax_attention_over_broadcast_embeddings():
     out = drop.apply(params, jnp.broadcast_to(query[:1], (b, q, d)), emb, deterministic=False,
                      rngs={"dropout": jax.random.PRNGKey(3)})
     np.testing.assert_allclose(out, jnp.broadcast_to(out[:1], out.shape), atol=1e-6)
+
+
+def test_embedding_lookup_is_the_gather_with_its_gradient():
+    """The one-hot lookup gives table[index] exactly and the gather's gradient (a scatter-add
+    over repeated indices, written here as a Python loop)."""
+    from o2v_jax.agents.o2v import embedding_lookup
+
+    table = jax.random.normal(jax.random.PRNGKey(0), (K, D)) * 1e3 + 1e-3  # exactness, not TF32
+    index = jnp.array([2, 0, 2, 3, 2, 0, 1])
+    np.testing.assert_array_equal(embedding_lookup(table, index), table[index])
+    weights = jax.random.normal(jax.random.PRNGKey(1), (index.shape[0], D))
+    grad = jax.grad(lambda t: jnp.sum(weights * embedding_lookup(t, index)))(table)
+    expected = np.zeros((K, D), np.float32)
+    for row, k in enumerate(np.asarray(index)):
+        expected[k] += np.asarray(weights[row])
+    np.testing.assert_allclose(grad, expected, rtol=1e-6)

@@ -54,6 +54,18 @@ class OptionAttention(nn.Module):
         return nn.DenseGeneral(features=self.features, axis=(-2, -1), name="out")(out)
 
 
+def embedding_lookup(table: jax.Array, index: jax.Array) -> jax.Array:
+    """table[index] ([K, d], [B] -> [B, d]) as a one-hot matmul.
+
+    Same values and gradient as the gather, but the gather's gradient is a scatter-add of B rows
+    into K (on a GPU, B x d atomic adds onto K x d addresses, serialised by contention), while
+    this one's is a [K, B] x [B, d] matmul. HIGHEST precision keeps it exact where the default
+    would round the table to TF32.
+    """
+    one_hot = jax.nn.one_hot(index, table.shape[0], dtype=table.dtype)
+    return jnp.matmul(one_hot, table, precision=jax.lax.Precision.HIGHEST)
+
+
 class O2VNetwork(nn.Module):
     action_size: int
     num_options: int = 4
@@ -93,7 +105,7 @@ class O2VNetwork(nn.Module):
 
     def _embed(self, option: jax.Array, detach: bool) -> jax.Array:
         table = jax.lax.stop_gradient(self.option_embeddings) if detach else self.option_embeddings
-        return table[option]
+        return embedding_lookup(table, option)
 
     def option_logits(self, obs, prev_option, is_first, deterministic: bool = True):
         """Logits [B, K] of P(o_t | s_t, o_{t-1}); the first-step head where is_first [B]."""
