@@ -215,8 +215,9 @@ def run_sweeps(args, sizes, out_dir: Path) -> list[dict]:
             add(measure_env(env, n, steps, random_actions=True))
             add(measure_ours("o2v", env, n, 4, 1, sizes))
     if "options" in args.sweep:
-        for k in sizes["options"]:
-            for algo in ("o2v", "dac"):
+        # O2V's curve first: its K=64 / K=4 ratio is the target, DAC's curve the comparison.
+        for algo in ("o2v", "dac"):
+            for k in sizes["options"]:
                 add(measure_ours(algo, env, base, k, 1, sizes))
     if "seeds" in args.sweep:
         for s in sizes["seeds"]:
@@ -286,17 +287,26 @@ def main(argv=None) -> int:
     p.add_argument("--sweep", nargs="+", choices=("base", "envs", "options", "seeds"), default=["base"])
     p.add_argument("--cpu-sizes", action="store_true", help="small sizes a CPU measures in minutes")
     p.add_argument("--no-brax", action="store_true", help="skip Brax's PPO")
+    p.add_argument("--options", type=int, nargs="+", default=None, help="K values of the options sweep")
+    p.add_argument("--envs", type=int, nargs="+", default=None, help="num_envs values of the envs sweep")
     p.add_argument("--plot", action="store_true", help="also draw the PNG (needs matplotlib)")
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
     from o2v_jax.envs import ENV_NAMES
 
+    if any(k < 1 for k in args.options or ()) or any(n < 1 for n in args.envs or ()):
+        print("error: --options and --envs take positive integers", file=sys.stderr)
+        return 2
     if args.env not in ENV_NAMES:
         print(f"error: unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}", file=sys.stderr)
         return 2
     import jax
 
-    sizes = CPU_SIZES if args.cpu_sizes or jax.default_backend() == "cpu" else GPU_SIZES
+    sizes = dict(CPU_SIZES if args.cpu_sizes or jax.default_backend() == "cpu" else GPU_SIZES)
+    if args.options:
+        sizes["options"] = tuple(args.options)
+    if args.envs:
+        sizes["envs"] = tuple(args.envs)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = run_sweeps(args, sizes, out)

@@ -1,5 +1,7 @@
 """The benchmark helpers that must be right for their numbers to mean anything."""
 
+import json
+
 import pytest
 import jax
 import jax.numpy as jnp
@@ -91,3 +93,28 @@ def test_brax_settings_for_our_brax_preset_are_brax_published_ant_settings():
     assert brax_settings(build_args([])) == published
     ablation = build_args(["--ours-set", "num_epochs=8"])
     assert brax_settings(ablation) == published and our_config(ablation, 0).num_epochs == 8
+
+
+def test_throughput_rejects_bad_sizes_and_envs_before_compiling(capsys):
+    from benchmarks import throughput
+
+    assert throughput.main(["--sweep", "options", "--options", "4", "0"]) == 2
+    assert "positive integers" in capsys.readouterr().err
+    assert throughput.main(["--env", "no_such_env"]) == 2
+    assert "unknown env" in capsys.readouterr().err
+
+
+def test_throughput_file_merges_rows_by_configuration(tmp_path):
+    from benchmarks.throughput import write
+
+    def r(name, k, sps):
+        return {"name": name, "algo": "o2v", "env": "ant", "num_envs": 8, "num_options": k, "num_seeds": 1,
+                "compile_s": 1.0, "sps_steady": sps, "sps_overall": sps / 2, "peak_mem_bytes": None,
+                "device": "Test Device 1", "jax_version": "0"}
+
+    write([r("ours_o2v", 4, 100.0), r("ours_o2v", 64, 90.0)], tmp_path)
+    path = write([r("ours_o2v", 4, 120.0)], tmp_path)  # a later call re-measures K=4 only
+    assert path.name == "throughput-test-device-1.json"
+    rows = {row["num_options"]: row["sps_steady"] for row in json.loads(path.read_text())}
+    assert rows == {4: 120.0, 64: 90.0}
+    assert path.with_suffix(".md").read_text().count("| ours_o2v |") == 2
