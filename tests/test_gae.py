@@ -94,3 +94,27 @@ class GaeTest(parameterized.TestCase):
         x = jnp.array([1.0, 2.0, 3.0, 6.0])
         y = normalize(x)
         np.testing.assert_allclose([y.mean(), y.std()], [0.0, 1.0], atol=1e-5)
+
+
+def test_two_mdp_targets_are_two_gaes_from_one_scan():
+    """Both MDPs' advantages match the plain loop against their own values; the returns they
+    share come from a single backward scan."""
+    import jax
+
+    from o2v_jax.agents.common import two_mdp_targets
+    from o2v_jax.config import HParams
+
+    rewards, high, bootstrap, terms, ends = make_case(3)
+    low = np.random.default_rng(4).normal(size=high.shape)
+    hp = HParams(discount=0.9, gae_lambda=0.8)
+    extras = {"high": jnp.asarray(high), "low": jnp.asarray(low)}
+    args = (jnp.asarray(rewards), jnp.asarray(terms), jnp.asarray(ends), extras, jnp.asarray(bootstrap), hp)
+    out = two_mdp_targets(*args, normalize=False, high_value="high", low_value="low")
+    for adv, ret, values in (("option_adv", "option_ret", high), ("action_adv", "action_ret", low)):
+        expected = python_gae(rewards, values, bootstrap, terms, ends, 0.9, 0.8)
+        np.testing.assert_allclose(out[adv], expected, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(out[ret], expected + values, rtol=1e-5, atol=1e-5)
+    normalized = two_mdp_targets(*args, normalize=True, high_value="high", low_value="low")
+    np.testing.assert_allclose(normalized["action_adv"], normalize(out["action_adv"]), rtol=1e-5, atol=1e-6)
+    jaxpr = jax.make_jaxpr(lambda *a: two_mdp_targets(*a, normalize=True, high_value="high", low_value="low"))(*args)
+    assert [e.primitive.name for e in jaxpr.jaxpr.eqns].count("scan") == 1

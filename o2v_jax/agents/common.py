@@ -89,16 +89,15 @@ def _tanh_log_det(x):
 def two_mdp_targets(rewards, terminations, episode_ends, extras, bootstrap, hparams, normalize: bool,
                     high_value: str, low_value: str) -> dict:
     """GAE for the high MDP (advantage against extras[high_value]) and the low MDP (against
-    extras[low_value]), both bootstrapping from `bootstrap`."""
+    extras[low_value]), both bootstrapping from `bootstrap`.
 
-    def one(values):
-        est = gae_lib.gae(rewards, values, bootstrap, terminations, episode_ends, hparams.discount, hparams.gae_lambda)
-        adv = gae_lib.normalize(est.advantages) if normalize else est.advantages
-        return adv, est.returns
-
-    option_adv, option_ret = one(extras[high_value])
-    action_adv, action_ret = one(extras[low_value])
-    return {"option_adv": option_adv, "option_ret": option_ret, "action_adv": action_adv, "action_ret": action_ret}
+    The lambda-returns depend only on rewards, cuts and the bootstrap values, which the two MDPs
+    share, so one backward scan serves both; only the advantages differ."""
+    est = gae_lib.gae(rewards, extras[high_value], bootstrap, terminations, episode_ends, hparams.discount,
+                      hparams.gae_lambda)
+    finish = gae_lib.normalize if normalize else (lambda adv: adv)
+    return {"option_adv": finish(est.advantages), "option_ret": est.returns,
+            "action_adv": finish(est.returns - extras[low_value]), "action_ret": est.returns}
 
 
 def option_rollout_metrics(extras: dict, num_options: int) -> dict:

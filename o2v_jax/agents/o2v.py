@@ -14,10 +14,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from o2v_jax import gae as gae_lib
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
-from o2v_jax.agents.common import OptionCarry, PreviousOptionCarry
+from o2v_jax.agents.common import OptionCarry, PreviousOptionCarry, two_mdp_targets
 from o2v_jax.agents.init import orthogonal
 from o2v_jax.config import HParams, TrainConfig
 
@@ -192,14 +191,8 @@ class O2VAgent(PreviousOptionCarry):
         return option_value(logits, q)
 
     def targets(self, rewards, terminations, episode_ends, extras, bootstrap, hparams: HParams, normalize: bool):
-        def one(values):
-            est = gae_lib.gae(rewards, values, bootstrap, terminations, episode_ends, hparams.discount, hparams.gae_lambda)
-            adv = gae_lib.normalize(est.advantages) if normalize else est.advantages
-            return adv, est.returns
-
-        option_adv, option_ret = one(extras["vbar"])
-        action_adv, action_ret = one(extras["q_option"])
-        return {"option_adv": option_adv, "option_ret": option_ret, "action_adv": action_adv, "action_ret": action_ret}
+        return two_mdp_targets(rewards, terminations, episode_ends, extras, bootstrap, hparams, normalize,
+                               high_value="vbar", low_value="q_option")
 
     def loss_terms(self, params, batch: Minibatch, hparams: HParams, key):
         net = self.network
