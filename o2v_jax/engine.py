@@ -12,6 +12,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 import optax
+from jax.flatten_util import ravel_pytree
 
 from o2v_jax import normalizer, sharding
 from o2v_jax.agents import make_agent
@@ -92,7 +93,7 @@ class Trainer:
         n = self.config.num_envs
         return TrainState(
             params=params,
-            opt_state=self.optimizer.init(params),
+            opt_state=self.optimizer.init(ravel_pytree(params)[0]),
             obs_stats=normalizer.RunningStats.create(self.obs_size),
             env_state=env_state,
             agent_carry=self.agent.initial_carry(n),
@@ -146,10 +147,14 @@ class Trainer:
             return sum(terms[g] for g in groups), metrics
 
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-        grads, grad_norm = clip_by_global_norm(grads, hparams.max_grad_norm)
-        updates, opt_state = self.optimizer.update(grads, opt_state, params)
-        updates = freeze(updates, self.frozen)
-        params = optax.apply_updates(params, jax.tree.map(lambda u: -hparams.learning_rate * u, updates))
+        # Adam runs on all parameters as one flat vector: a handful of kernels per step instead
+        # of a handful per parameter array (O2V has ~50 arrays), and 3x less optimiser HLO.
+        flat_grads, unravel = ravel_pytree(grads)
+        flat_grads, grad_norm = clip_by_global_norm(flat_grads, hparams.max_grad_norm)
+        updates, opt_state = self.optimizer.update(flat_grads, opt_state)
+        if self.frozen:
+            updates = updates * ravel_pytree(freeze(jax.tree.map(jnp.ones_like, params), self.frozen))[0]
+        params = jax.tree.map(lambda p, u: p - hparams.learning_rate * u, params, unravel(updates))
         return (params, opt_state), dict(metrics, loss=loss, grad_norm=grad_norm)
 
     def epoch(self, groups, hparams, batch, carry, key):

@@ -116,3 +116,44 @@ def test_mjx_ant_state_with_empty_arrays_checkpoints_exactly(tmp_path):
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
         assert a.shape == b.shape and a.dtype == b.dtype
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_minibatch_step_is_optax_adam_on_the_param_tree():
+    """The engine's flat-vector Adam step (clipping, learning rate, frozen embeddings) against
+    optax's clip_by_global_norm + scale_by_adam applied leaf by leaf to the param tree."""
+    import optax
+
+    from o2v_jax.agents.base import Minibatch
+    from o2v_jax.engine import _flatten_time
+
+    hp = HParams(learning_rate=1e-2, max_grad_norm=0.05).as_arrays()  # small norm: clipping active
+    trainer = make_train(TINY, frozen=("option_embeddings",))
+    state = trainer.init(jax.random.PRNGKey(0))
+    _, traj, _ = jax.jit(trainer.rollout)(state, jax.random.PRNGKey(1))
+    extras = _flatten_time(traj.extras)
+    targets = trainer.agent.targets(traj.reward, traj.termination, traj.episode_end, traj.extras,
+                                    jnp.zeros_like(traj.reward), hp, True)
+    batch = Minibatch(obs=_flatten_time(traj.obs), action=_flatten_time(traj.action), extras=extras,
+                      targets=_flatten_time(targets))
+    groups, key = tuple(trainer.agent.loss_groups), jax.random.PRNGKey(2)
+    step = jax.jit(lambda c, xs: trainer.minibatch_step(groups, hp, c, xs))
+    carry = (state.params, state.opt_state)
+    reference = optax.chain(optax.clip_by_global_norm(0.05), optax.scale_by_adam(eps=1e-5))
+    ref_params, ref_opt = state.params, reference.init(state.params)
+    loss = lambda p: sum(trainer.agent.loss_terms(p, batch, hp, key)[0][g] for g in groups)
+
+    @jax.jit
+    def ref_step(params, opt):
+        updates, opt = reference.update(jax.grad(loss)(params), opt)
+        updates["params"]["option_embeddings"] = jnp.zeros_like(updates["params"]["option_embeddings"])
+        return jax.tree.map(lambda p, u: p - 1e-2 * u, params, updates), opt
+
+    for _ in range(3):
+        carry, metrics = step(carry, (batch, key))
+        ref_params, ref_opt = ref_step(ref_params, ref_opt)
+    assert float(metrics["grad_norm"]) > 0.05
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6), carry[0], ref_params)
+    np.testing.assert_array_equal(carry[0]["params"]["option_embeddings"],
+                                  state.params["params"]["option_embeddings"])
+    moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), carry[0], state.params)
+    assert moved["params"]["decoder_0"]["kernel"] > 1e-3
