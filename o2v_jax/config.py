@@ -78,6 +78,8 @@ class TrainConfig:
     """Hidden width of the first-step option head P(o_0 | s_0)."""
     dropout: float = 0.0
     """Dropout in the encoder during updates (authors: 0.2; here 0 keeps PPO's ratio on-policy)."""
+    max_action_std: float = 0.0
+    """O2V decoder: upper bound on the action std (0: none, the authors' softplus head)."""
     detach_embeddings: bool = True
     """Stop gradients from the decoder and critic into the embeddings (the authors' choice)."""
     update_mode: str = "joint"
@@ -191,6 +193,8 @@ def validate(config: TrainConfig) -> None:
         raise ConfigError(f"embed_dim {config.embed_dim} is not divisible by num_heads {config.num_heads}")
     if config.update_mode not in UPDATE_MODES:
         raise ConfigError(f"unknown update_mode {config.update_mode!r}; valid: {', '.join(UPDATE_MODES)}")
+    if config.max_action_std < 0:
+        raise ConfigError(f"max_action_std must be >= 0 (0: unbounded), got {config.max_action_std}")
     if not 0.0 <= config.dropout < 1.0:
         raise ConfigError(f"dropout must be in [0, 1), got {config.dropout}")
     if config.transfer_env:

@@ -17,7 +17,7 @@ _CONFIG_FLAGS = {
     "total_steps": int, "num_envs": int, "unroll_length": int, "num_epochs": int, "num_minibatches": int,
     "episode_length": int, "action_repeat": int, "num_options": int, "embed_dim": int, "num_heads": int,
     "ff_dim": int, "dropout": float, "iterations_per_chunk": int, "seed": int, "num_seeds": int,
-    "gae_horizon": int,
+    "gae_horizon": int, "max_action_std": float,
 }
 _HPARAM_FLAGS = {
     "lr": "learning_rate", "clip_eps": "clip_eps", "discount": "discount", "gae_lambda": "gae_lambda",

@@ -72,3 +72,7 @@ def test_defaults_follow_the_device():
     assert cfg.hparams.learning_rate == 1e-3 and cfg.num_envs == 256 and cfg.total_steps >= 10_000_000
     with pytest.raises(ConfigError):
         config_from_args(build_parser().parse_args(["--env", "ant", "--discount", "1.5"]), accelerator=False)
+    capped = config_from_args(build_parser().parse_args(["--env", "reacher", "--max-action-std", "1"]), accelerator=False)
+    assert capped.max_action_std == 1.0
+    with pytest.raises(ConfigError, match="max_action_std must be >= 0"):
+        config_from_args(build_parser().parse_args(["--env", "ant", "--max-action-std", "-1"]), accelerator=False)

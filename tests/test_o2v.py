@@ -174,3 +174,15 @@ def test_embedding_lookup_is_the_gather_with_its_gradient():
     for row, k in enumerate(np.asarray(index)):
         expected[k] += np.asarray(weights[row])
     np.testing.assert_allclose(grad, expected, rtol=1e-6)
+
+
+def test_max_action_std_bounds_the_decoder_std_only_where_it_exceeds_the_bound():
+    free, params = make()
+    capped, _ = make(max_action_std=0.7)
+    obs = jnp.concatenate([obs_batch(), 300.0 * obs_batch(2)])  # far-out rows: ReLU features grow with them
+    option = jnp.arange(obs.shape[0]) % K
+    _, std_free = free.network.apply(params, obs, option, method=free.network.action_dist)
+    _, std_capped = capped.network.apply(params, obs, option, method=capped.network.action_dist)
+    assert float(std_free.max()) > 0.7  # the unbounded head does exceed it on these inputs
+    np.testing.assert_allclose(std_capped, np.minimum(std_free, 0.7), rtol=1e-6)
+    assert float(std_capped.min()) < 0.7  # and leaves the rest alone

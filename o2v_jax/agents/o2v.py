@@ -77,6 +77,7 @@ class O2VNetwork(nn.Module):
     critic_activation: str = "tanh"
     first_option_hidden: int = 64
     dropout: float = 0.0
+    max_action_std: float = 0.0
     detach_embeddings: bool = True
 
     def setup(self):
@@ -129,7 +130,12 @@ class O2VNetwork(nn.Module):
         act = {"tanh": nn.tanh, "relu": nn.relu, "swish": nn.swish}[self.activation]
         for layer in self.decoder:
             x = act(layer(x))
-        return nn.tanh(self.mean_head(x)), nn.softplus(self.std_head(x)) + MIN_STD
+        std = nn.softplus(self.std_head(x)) + MIN_STD
+        if self.max_action_std > 0:
+            # ReLU features are unbounded, and so is a softplus std on them: on reacher a few
+            # states' std grew into the hundreds while the median stayed < 0.1 (see README).
+            std = jnp.minimum(std, self.max_action_std)
+        return nn.tanh(self.mean_head(x)), std
 
     def q_values(self, obs):
         """Q_O[s, .] [B, K]."""
@@ -253,6 +259,7 @@ def make_o2v_agent(config: TrainConfig, obs_size: int, action_size: int) -> O2VA
         critic_activation=config.critic_activation,
         first_option_hidden=config.first_option_hidden,
         dropout=config.dropout,
+        max_action_std=config.max_action_std,
         detach_embeddings=config.detach_embeddings,
     )
     return O2VAgent(network=network, obs_size=obs_size)
