@@ -61,13 +61,13 @@ class TrainConfig:
     ff_dim: int = 50
     """Hidden width of the encoder's feed-forward block."""
     hidden: tuple[int, ...] = (64, 64)
-    """Hidden widths of the action decoder (ReLU, as the authors)."""
+    """Hidden widths of the action decoder."""
     critic_hidden: tuple[int, ...] = (64, 64)
     """Hidden widths of the critic Q_O[s, .]."""
     critic_activation: str = "tanh"
     """Critic activation: tanh, relu or swish."""
     actor_activation: str = ""
-    """Policy-network activation; '' is the algorithm's own (O2V decoder: relu; baselines: tanh)."""
+    """Policy-network activation; '' is tanh (the authors' O2V decoder: relu, see README)."""
     squash_actions: bool = False
     """Baselines: Brax's tanh-Gaussian (action = tanh(sample)) instead of a Gaussian with tanh mean."""
     state_dependent_std: bool = True

@@ -72,7 +72,7 @@ class O2VNetwork(nn.Module):
     num_heads: int = 1
     ff_dim: int = 50
     hidden: tuple[int, ...] = (64, 64)
-    activation: str = "relu"
+    activation: str = "tanh"
     critic_hidden: tuple[int, ...] = (64, 64)
     critic_activation: str = "tanh"
     first_option_hidden: int = 64
@@ -254,7 +254,9 @@ def make_o2v_agent(config: TrainConfig, obs_size: int, action_size: int) -> O2VA
         num_heads=config.num_heads,
         ff_dim=config.ff_dim,
         hidden=tuple(config.hidden),
-        activation=config.actor_activation or "relu",
+        # tanh, not the authors' ReLU: on ReLU features the softplus std is unbounded, and on
+        # reacher it grew into the hundreds in a few states and the return collapsed (README).
+        activation=config.actor_activation or "tanh",
         critic_hidden=tuple(config.critic_hidden),
         critic_activation=config.critic_activation,
         first_option_hidden=config.first_option_hidden,
