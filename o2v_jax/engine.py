@@ -148,7 +148,7 @@ class Trainer:
 
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
         # Adam runs on all parameters as one flat vector: a handful of kernels per step instead
-        # of a handful per parameter array (O2V has ~50 arrays), and 3x less optimiser HLO.
+        # of a handful per parameter array (O2V has ~50); O2V's step HLO halves (benchmarks/README).
         flat_grads, unravel = ravel_pytree(grads)
         flat_grads, grad_norm = clip_by_global_norm(flat_grads, hparams.max_grad_norm)
         updates, opt_state = self.optimizer.update(flat_grads, opt_state)

@@ -165,7 +165,7 @@ def test_embedding_lookup_is_the_gather_with_its_gradient():
     over repeated indices, written here as a Python loop)."""
     from o2v_jax.agents.o2v import embedding_lookup
 
-    table = jax.random.normal(jax.random.PRNGKey(0), (K, D)) * 1e3 + 1e-3  # exactness, not TF32
+    table = jax.random.normal(jax.random.PRNGKey(0), (K, D)) * 1e3 + 1e-3  # large values: any rounding would show
     index = jnp.array([2, 0, 2, 3, 2, 0, 1])
     np.testing.assert_array_equal(embedding_lookup(table, index), table[index])
     weights = jax.random.normal(jax.random.PRNGKey(1), (index.shape[0], D))
@@ -177,9 +177,11 @@ def test_embedding_lookup_is_the_gather_with_its_gradient():
 
 
 def test_max_action_std_bounds_the_decoder_std_only_where_it_exceeds_the_bound():
-    free, params = make()
-    capped, _ = make(max_action_std=0.7)
-    obs = jnp.concatenate([obs_batch(), 300.0 * obs_batch(2)])  # far-out rows: ReLU features grow with them
+    # The authors' ReLU decoder, where the cap matters: its features, and so the std, grow with
+    # far-out observations.
+    free, params = make(actor_activation="relu")
+    capped, _ = make(actor_activation="relu", max_action_std=0.7)
+    obs = jnp.concatenate([obs_batch(), 300.0 * obs_batch(2)])
     option = jnp.arange(obs.shape[0]) % K
     _, std_free = free.network.apply(params, obs, option, method=free.network.action_dist)
     _, std_capped = capped.network.apply(params, obs, option, method=capped.network.action_dist)
