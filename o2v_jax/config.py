@@ -195,6 +195,8 @@ def validate(config: TrainConfig) -> None:
         raise ConfigError(f"unknown update_mode {config.update_mode!r}; valid: {', '.join(UPDATE_MODES)}")
     if config.max_action_std < 0:
         raise ConfigError(f"max_action_std must be >= 0 (0: unbounded), got {config.max_action_std}")
+    if config.max_action_std > 0 and config.algo != "o2v":
+        raise ConfigError("max_action_std caps O2V's decoder std; the baselines' heads do not read it")
     if not 0.0 <= config.dropout < 1.0:
         raise ConfigError(f"dropout must be in [0, 1), got {config.dropout}")
     if config.transfer_env:

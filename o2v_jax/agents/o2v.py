@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
-from o2v_jax.agents.common import OptionCarry, PreviousOptionCarry, two_mdp_targets
+from o2v_jax.agents.common import ACTIVATIONS, OptionCarry, PreviousOptionCarry, two_mdp_targets
 from o2v_jax.agents.init import orthogonal
 from o2v_jax.config import HParams, TrainConfig
 
@@ -127,7 +127,7 @@ class O2VNetwork(nn.Module):
         """Mean and std [B, A] of the decoder given any embedding vectors [B, d] (used to probe
         what each dimension of an option's embedding does)."""
         x = jnp.concatenate([obs, embedding], axis=-1)
-        act = {"tanh": nn.tanh, "relu": nn.relu, "swish": nn.swish}[self.activation]
+        act = ACTIVATIONS[self.activation]
         for layer in self.decoder:
             x = act(layer(x))
         std = nn.softplus(self.std_head(x)) + MIN_STD
@@ -139,7 +139,7 @@ class O2VNetwork(nn.Module):
 
     def q_values(self, obs):
         """Q_O[s, .] [B, K]."""
-        act = {"tanh": nn.tanh, "relu": nn.relu, "swish": nn.swish}[self.critic_activation]
+        act = ACTIVATIONS[self.critic_activation]
         x = obs
         for layer in self.critic:
             x = act(layer(x))
