@@ -138,26 +138,26 @@ class Trainer:
         return carry, traj, jax.tree.map(jnp.sum, finished)
 
     # ---- update ---------------------------------------------------------------------------
-    def minibatch_step(self, groups, hparams, carry, xs):
-        params, opt_state = carry
+    def minibatch_step(self, groups, hparams, unravel, carry, xs):
+        """One Adam step. The update carries all parameters as one flat vector [P] (`unravel`
+        rebuilds the tree inside the loss): clipping, Adam, the frozen mask and the step are a
+        handful of kernels instead of a handful per parameter array (O2V has ~50)."""
+        flat_params, opt_state = carry  # [P], Adam's moments of [P]
         batch, key = xs
 
-        def loss_fn(p):
-            terms, metrics = self.agent.loss_terms(p, batch, hparams, key)
+        def loss_fn(flat):
+            terms, metrics = self.agent.loss_terms(unravel(flat), batch, hparams, key)
             return sum(terms[g] for g in groups), metrics
 
-        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-        # Adam runs on all parameters as one flat vector: a handful of kernels per step instead
-        # of a handful per parameter array (O2V has ~50); O2V's step HLO halves (benchmarks/README).
-        flat_grads, unravel = ravel_pytree(grads)
+        (loss, metrics), flat_grads = jax.value_and_grad(loss_fn, has_aux=True)(flat_params)
         flat_grads, grad_norm = clip_by_global_norm(flat_grads, hparams.max_grad_norm)
         updates, opt_state = self.optimizer.update(flat_grads, opt_state)
         if self.frozen:
-            updates = updates * ravel_pytree(freeze(jax.tree.map(jnp.ones_like, params), self.frozen))[0]
-        params = jax.tree.map(lambda p, u: p - hparams.learning_rate * u, params, unravel(updates))
-        return (params, opt_state), dict(metrics, loss=loss, grad_norm=grad_norm)
+            updates = updates * ravel_pytree(freeze(jax.tree.map(jnp.ones_like, unravel(flat_params)), self.frozen))[0]
+        flat_params = flat_params - hparams.learning_rate * updates
+        return (flat_params, opt_state), dict(metrics, loss=loss, grad_norm=grad_norm)
 
-    def epoch(self, groups, hparams, batch, carry, key):
+    def epoch(self, groups, hparams, unravel, batch, carry, key):
         cfg = self.config
         k_perm, k_mb = jax.random.split(key)
         perm = jax.random.permutation(k_perm, cfg.batch_size)
@@ -165,7 +165,7 @@ class Trainer:
         # Every device takes its share of every minibatch (a no-op on one device).
         shuffled = sharding.constrain_batch(shuffled, self.mesh, axis=1)
         keys = jax.random.split(k_mb, cfg.num_minibatches)
-        step = lambda c, xs: self.minibatch_step(groups, hparams, c, xs)
+        step = lambda c, xs: self.minibatch_step(groups, hparams, unravel, c, xs)
         return jax.lax.scan(step, carry, (shuffled, keys))
 
     def update(self, params, opt_state, batch: Minibatch, hparams, key):
@@ -173,13 +173,14 @@ class Trainer:
             phases = (tuple(self.agent.loss_groups),)
         else:
             phases = tuple((g,) for g in self.agent.loss_groups)
-        carry, all_metrics = (params, opt_state), []
+        flat_params, unravel = ravel_pytree(params)
+        carry, all_metrics = (flat_params, opt_state), []
         for groups, k in zip(phases, jax.random.split(key, len(phases))):
-            body = lambda c, kk: self.epoch(groups, hparams, batch, c, kk)
+            body = lambda c, kk: self.epoch(groups, hparams, unravel, batch, c, kk)
             carry, metrics = jax.lax.scan(body, carry, jax.random.split(k, self.config.num_epochs))
             all_metrics.append(jax.tree.map(jnp.mean, metrics))
         merged = jax.tree.map(lambda *m: jnp.mean(jnp.stack(m)), *all_metrics)
-        return carry[0], carry[1], merged
+        return unravel(carry[0]), carry[1], merged
 
     # ---- one iteration --------------------------------------------------------------------
     def iteration(self, state: TrainState, _=None):

@@ -118,3 +118,38 @@ def test_throughput_file_merges_rows_by_configuration(tmp_path):
     rows = {row["num_options"]: row["sps_steady"] for row in json.loads(path.read_text())}
     assert rows == {4: 120.0, 64: 90.0}
     assert path.with_suffix(".md").read_text().count("| ours_o2v |") == 2
+
+
+def test_step_cost_counts_the_entry_computations_launching_instructions():
+    from benchmarks.step_cost import entry_ops, launched
+
+    hlo = """HloModule m
+
+%fused_computation (p: f32[4]) -> f32[4] {
+  %p = f32[4]{0} parameter(0)
+  ROOT %n = f32[4]{0} negate(f32[4]{0} %p)
+}
+
+ENTRY %main (a: f32[4], b: f32[4,4]) -> (f32[4], f32[4]) {
+  %a = f32[4]{0} parameter(0)
+  %b = f32[4,4]{1,0} parameter(1)
+  %fusion = f32[4]{0} fusion(f32[4]{0} %a), kind=kLoop, calls=%fused_computation
+  %dot.1 = f32[4]{0} dot(f32[4,4]{1,0} %b, f32[4]{0} %fusion), lhs_contracting_dims={1}, rhs_contracting_dims={0}
+  %bitcast.2 = f32[4]{0} bitcast(f32[4]{0} %dot.1)
+  %custom-call.3 = (f32[4]{0}, s8[16]{0}) custom-call(f32[4]{0} %bitcast.2), custom_call_target="__cublas$gemm"
+  %get-tuple-element.4 = f32[4]{0} get-tuple-element((f32[4]{0}, s8[16]{0}) %custom-call.3), index=0
+  ROOT %tuple = (f32[4]{0}, f32[4]{0}) tuple(f32[4]{0} %fusion, f32[4]{0} %get-tuple-element.4)
+}
+"""
+    counts = entry_ops(hlo)
+    assert counts == {"parameter": 2, "fusion": 1, "dot": 1, "bitcast": 1, "custom-call": 1,
+                      "get-tuple-element": 1, "tuple": 1}  # the fused computation's negate is not counted
+    assert launched(counts) == 3
+
+
+def test_step_cost_rejects_bad_input_before_any_compile(capsys):
+    from benchmarks.step_cost import main
+
+    assert main(["--algos", "sac"]) == 2 and "unknown algo" in capsys.readouterr().err
+    assert main(["--env", "pong"]) == 2 and "unknown env pong" in capsys.readouterr().err
+    assert main(["--minibatch", "0"]) == 2 and "must be positive" in capsys.readouterr().err

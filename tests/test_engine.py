@@ -123,12 +123,14 @@ def test_minibatch_step_is_optax_adam_on_the_param_tree():
     optax's clip_by_global_norm + scale_by_adam applied leaf by leaf to the param tree."""
     import optax
 
+    from jax.flatten_util import ravel_pytree
+
     from o2v_jax.agents.base import Minibatch
     from o2v_jax.engine import _flatten_time
 
     hp = HParams(learning_rate=1e-2, max_grad_norm=0.05).as_arrays()  # small norm: clipping active
     trainer = make_train(TINY, frozen=("option_embeddings",))
-    state = trainer.init(jax.random.PRNGKey(0))
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     _, traj, _ = jax.jit(trainer.rollout)(state, jax.random.PRNGKey(1))
     extras = _flatten_time(traj.extras)
     targets = trainer.agent.targets(traj.reward, traj.termination, traj.episode_end, traj.extras,
@@ -136,8 +138,9 @@ def test_minibatch_step_is_optax_adam_on_the_param_tree():
     batch = Minibatch(obs=_flatten_time(traj.obs), action=_flatten_time(traj.action), extras=extras,
                       targets=_flatten_time(targets))
     groups, key = tuple(trainer.agent.loss_groups), jax.random.PRNGKey(2)
-    step = jax.jit(lambda c, xs: trainer.minibatch_step(groups, hp, c, xs))
-    carry = (state.params, state.opt_state)
+    flat, unravel = ravel_pytree(state.params)
+    step = jax.jit(lambda c, xs: trainer.minibatch_step(groups, hp, unravel, c, xs))
+    carry = (flat, state.opt_state)
     reference = optax.chain(optax.clip_by_global_norm(0.05), optax.scale_by_adam(eps=1e-5))
     ref_params, ref_opt = state.params, reference.init(state.params)
     loss = lambda p: sum(trainer.agent.loss_terms(p, batch, hp, key)[0][g] for g in groups)
@@ -152,8 +155,8 @@ def test_minibatch_step_is_optax_adam_on_the_param_tree():
         carry, metrics = step(carry, (batch, key))
         ref_params, ref_opt = ref_step(ref_params, ref_opt)
     assert float(metrics["grad_norm"]) > 0.05
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6), carry[0], ref_params)
-    np.testing.assert_array_equal(carry[0]["params"]["option_embeddings"],
-                                  state.params["params"]["option_embeddings"])
-    moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), carry[0], state.params)
+    params = unravel(carry[0])
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6), params, ref_params)
+    np.testing.assert_array_equal(params["params"]["option_embeddings"], state.params["params"]["option_embeddings"])
+    moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), params, state.params)
     assert moved["params"]["decoder_0"]["kernel"] > 1e-3
