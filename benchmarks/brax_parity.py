@@ -134,7 +134,10 @@ def train_ours(config, eval_envs: int, seed: int) -> dict:
 
     trainer = make_train(config)
     t0 = time.perf_counter()
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(seed))
+    # As `o2v_jax.run.train`: one reset executable for init and for the refresh after each chunk.
+    key = jax.random.PRNGKey(seed)
+    reset, refresh = jax.jit(trainer.env.reset), jax.jit(trainer.refresh_resets)
+    state = jax.jit(trainer.init_with_envs)(key, reset(trainer.env_key(key)))
     chunk = jax.jit(trainer.train_chunk, donate_argnums=() if jax.default_backend() == "cpu" else (0,))
     chunk = chunk.lower(state).compile()
     compile_s = time.perf_counter() - t0
@@ -150,7 +153,8 @@ def train_ours(config, eval_envs: int, seed: int) -> dict:
     for c in range(config.num_chunks):
         t = time.perf_counter()
         state, metrics = chunk(state)
-        jax.block_until_ready(metrics)
+        state = refresh(state, reset(trainer.reset_key(state)))
+        jax.block_until_ready((state, metrics))
         sps.append(steps_per_chunk / (time.perf_counter() - t))
         curve.append(evaluate((c + 1) * steps_per_chunk))
     return {"curve": curve, "sps_per_epoch": sps, "sps_steady": float(np.median(sps[1:] or sps)),

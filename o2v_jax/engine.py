@@ -87,9 +87,18 @@ class Trainer:
 
     # ---- initial state --------------------------------------------------------------------
     def init(self, key: jax.Array, hparams: HParams | None = None) -> TrainState:
-        k_params, k_env, k_next = jax.random.split(key, 3)
+        return self.init_with_envs(key, self.env.reset(self.env_key(key)), hparams)
+
+    @staticmethod
+    def env_key(key: jax.Array) -> jax.Array:
+        """The key `init(key)` resets the envs with."""
+        return jax.random.split(key, 3)[1]
+
+    def init_with_envs(self, key: jax.Array, env_state, hparams: HParams | None = None) -> TrainState:
+        """`init(key)` given `env.reset(env_key(key))`: a host that runs that reset as its own
+        executable reuses it for `refresh_resets` (one compile of the physics' reset, not two)."""
+        k_params, _, k_next = jax.random.split(key, 3)
         params = self.agent.init(k_params)
-        env_state = self.env.reset(k_env)
         n = self.config.num_envs
         return TrainState(
             params=params,
@@ -102,6 +111,22 @@ class Trainer:
             key=k_next,
             iteration=jnp.zeros((), jnp.int32),
         )
+
+    # ---- between chunks: fresh initial states for the auto-reset --------------------------
+    @staticmethod
+    def reset_key(state: TrainState) -> jax.Array:
+        """The key the envs are reset with after a chunk (`refresh`)."""
+        return jax.random.split(state.key)[0]
+
+    def refresh_resets(self, state: TrainState, fresh_env_state) -> TrainState:
+        """Finished envs restart from `fresh_env_state` (= `env.reset(reset_key(state))`) from
+        now on; envs mid-episode are untouched. Done between chunks, not inside them: an MJX
+        reset compiles as much physics as a step (a quarter of an ant chunk's CPU compile)."""
+        return state.replace(env_state=self.env.with_initial_states(state.env_state, fresh_env_state),
+                             key=jax.random.split(state.key)[1])
+
+    def refresh(self, state: TrainState) -> TrainState:
+        return self.refresh_resets(state, self.env.reset(self.reset_key(state)))
 
     def normalize(self, stats, obs):
         return normalizer.normalize(stats, obs) if self.config.normalize_observations else obs
@@ -185,7 +210,7 @@ class Trainer:
     # ---- one iteration --------------------------------------------------------------------
     def iteration(self, state: TrainState, _=None):
         cfg, hp = self.config, state.hparams
-        key, k_roll, k_update, k_reset = jax.random.split(state.key, 4)
+        key, k_roll, k_update = jax.random.split(state.key, 3)
         carry, traj, finished = self.rollout(state, k_roll)
 
         obs = self.normalize(state.obs_stats, traj.obs)
@@ -203,24 +228,26 @@ class Trainer:
         params, opt_state, metrics = self.update(state.params, state.opt_state, batch, hp, k_update)
 
         obs_stats = normalizer.update(state.obs_stats, traj.obs) if cfg.normalize_observations else state.obs_stats
-        env_state = self.env.refresh_resets(carry.env_state, k_reset)
         metrics.update(self.agent.rollout_metrics(traj.extras))
         metrics.update(finished)
         metrics["reward_mean"] = jnp.mean(traj.reward)
         new_state = state.replace(
-            params=params, opt_state=opt_state, obs_stats=obs_stats, env_state=env_state,
+            params=params, opt_state=opt_state, obs_stats=obs_stats, env_state=carry.env_state,
             agent_carry=carry.agent_carry, episode=carry.episode, key=key, iteration=state.iteration + 1,
         )
         return new_state, metrics
 
-    def switch_task(self, state: TrainState) -> TrainState:
+    def switch_task(self, state: TrainState, fresh_env_state=None) -> TrainState:
         """Carry a state trained on another task over to this trainer's task: everything learnt
-        stays (params, optimiser, normaliser, options); the envs and episodes start afresh."""
-        k_env, k_next = jax.random.split(state.key)
+        stays (params, optimiser, normaliser, options); the envs and episodes start afresh, from
+        `fresh_env_state` (default: `env.reset(reset_key(state))`, computed here)."""
+        if fresh_env_state is None:
+            fresh_env_state = self.env.reset(self.reset_key(state))
         n = self.config.num_envs
         return state.replace(
-            env_state=self.env.reset(k_env), agent_carry=self.agent.initial_carry(n),
-            episode=EpisodeStats(ret=jnp.zeros((n,), jnp.float32), length=jnp.zeros((n,), jnp.float32)), key=k_next)
+            env_state=fresh_env_state, agent_carry=self.agent.initial_carry(n),
+            episode=EpisodeStats(ret=jnp.zeros((n,), jnp.float32), length=jnp.zeros((n,), jnp.float32)),
+            key=jax.random.split(state.key)[1])
 
     # ---- chunks and whole runs ------------------------------------------------------------
     def train_chunk(self, state: TrainState, num_iterations: int | None = None):
@@ -234,10 +261,14 @@ class Trainer:
         return state, metrics
 
     def train(self, key: jax.Array, hparams: HParams | None = None):
-        """A whole run from a key: init, then every iteration. Returns (state, per-chunk metrics)."""
-        state = self.init(key, hparams)
-        chunk = lambda s, _: self.train_chunk(s)
-        return jax.lax.scan(chunk, state, None, length=self.config.num_chunks)
+        """A whole run from a key: init, then every chunk followed by `refresh`, as
+        `o2v_jax.run.train` does it. Returns (state, per-chunk metrics)."""
+
+        def chunk(state, _):
+            state, metrics = self.train_chunk(state)
+            return self.refresh(state), metrics
+
+        return jax.lax.scan(chunk, self.init(key, hparams), None, length=self.config.num_chunks)
 
 
 def freeze(updates, names: tuple[str, ...]):

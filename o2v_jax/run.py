@@ -218,6 +218,31 @@ def check_options(options: RunOptions) -> None:
             raise ConfigError("--wandb needs the wandb package: pip install wandb") from None
 
 
+class _HostSteps:
+    """The jitted steps the host runs around the chunks. One executable resets the envs for
+    `init`, for every refresh of the auto-reset's initial states after a chunk and for a task
+    switch, so the physics' reset compiles once per task (and never inside the chunk)."""
+
+    def __init__(self, trainer, shardings, mesh):
+        self.trainer = trainer
+        replicated = sharding.replicated(mesh)
+        self._env_keys = jax.jit(jax.vmap(trainer.env_key), out_shardings=replicated)
+        self._reset_keys = jax.jit(jax.vmap(trainer.reset_key), out_shardings=replicated)
+        self._reset = jax.jit(jax.vmap(trainer.env.reset), out_shardings=shardings.env_state)
+        self._init = jax.jit(jax.vmap(trainer.init_with_envs), out_shardings=shardings)
+        self._refresh = jax.jit(jax.vmap(trainer.refresh_resets), out_shardings=shardings)
+        self._switch = jax.jit(jax.vmap(trainer.switch_task), out_shardings=shardings)
+
+    def init(self, keys):
+        return self._init(keys, self._reset(self._env_keys(keys)))
+
+    def refresh(self, state):
+        return self._refresh(state, self._reset(self._reset_keys(state)))
+
+    def switch_task(self, state):
+        return self._switch(state, self._reset(self._reset_keys(state)))
+
+
 def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions = RunOptions()) -> dict:
     """Run `config` to completion (or from the last checkpoint, with options.resume)."""
     from o2v_jax.engine import make_train
@@ -236,6 +261,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
     second_trainer = _second_task_trainer(config, mesh, abstract) if config.transfer_env else None
 
     host = {"step": 0, "chunk": 0, "wall_time_s": 0.0}
+    host_steps = _HostSteps(trainer, shardings, mesh)
     t_start = time.perf_counter()
     if options.resume:
         state, host = checkpoint.restore(out, abstract, shardings=shardings)  # a CheckpointError before any compile
@@ -250,7 +276,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
         if main:
             (out / "config.json").write_text(json.dumps(to_dict(resolved), indent=2))
         say(describe(config, num_devices))
-        state = jax.jit(jax.vmap(trainer.init), out_shardings=shardings)(keys)
+        state = host_steps.init(keys)
         jax.block_until_ready(state)
     t_init = time.perf_counter() - t_start
     # Ahead-of-time compile: timed apart, and a state whose types drifted is refused rather
@@ -264,6 +290,8 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
     switch_chunk = config.switch_chunk
     on_second_task = switch_chunk is not None and host["chunk"] >= switch_chunk
     chunk = compile_chunk(second_trainer if on_second_task else trainer)
+    if on_second_task:
+        host_steps = _HostSteps(second_trainer, shardings, mesh)
     t_compile = time.perf_counter() - t0
     say(f"  init {t_init:.1f}s (includes its compile), train-chunk compile {t_compile:.1f}s")
 
@@ -292,12 +320,14 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
             for c in range(first_chunk, config.num_chunks):
                 if c == switch_chunk and not on_second_task:
                     t_switch = time.perf_counter()
-                    state = jax.jit(jax.vmap(second_trainer.switch_task), out_shardings=shardings)(state)
+                    host_steps = _HostSteps(second_trainer, shardings, mesh)
+                    state = host_steps.switch_task(state)
                     chunk, on_second_task = compile_chunk(second_trainer), True
                     say(f"  step {c * steps_per_chunk:,}: switched to {config.transfer_env} "
                         f"(compile {time.perf_counter() - t_switch:.1f}s)")
                 t_chunk = time.perf_counter()
                 state, metrics = chunk(state)
+                state = host_steps.refresh(state)
                 metrics = sharding.to_host(metrics)
                 now = time.perf_counter()
                 step = (c + 1) * steps_per_chunk

@@ -83,11 +83,17 @@ def test_o2v_learns_point_goals():
     assert float(metrics["option_duration"][-1]) > 1.0
 
 
-def test_mjx_ant_smoke():
+@pytest.fixture(scope="module")
+def ant():
+    """A tiny MJX ant trainer and its initial state: one compile of the reset for both tests."""
     config = TrainConfig(env="ant", num_envs=4, unroll_length=8, num_minibatches=2, num_epochs=1,
                          total_steps=64, iterations_per_chunk=1)
     trainer = make_train(config)
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    return trainer, jax.jit(trainer.init)(jax.random.PRNGKey(0))
+
+
+def test_mjx_ant_smoke(ant):
+    trainer, state = ant
     chunk = jax.jit(trainer.train_chunk)
     for _ in range(2):
         state, metrics = chunk(state)
@@ -99,14 +105,12 @@ def test_mjx_ant_smoke():
     assert float(state.obs_stats.count) == 2 * 4 * 8
 
 
-def test_mjx_ant_state_with_empty_arrays_checkpoints_exactly(tmp_path):
+def test_mjx_ant_state_with_empty_arrays_checkpoints_exactly(ant, tmp_path):
     """MJX states hold zero-size arrays (an ant has no actuator activations), which Orbax
     refuses; they are rebuilt from the abstract state on restore."""
     from o2v_jax import checkpoint
 
-    config = TrainConfig(env="ant", num_envs=4, unroll_length=8, num_minibatches=2, num_epochs=1,
-                         total_steps=64, iterations_per_chunk=1)
-    state = jax.jit(make_train(config).init)(jax.random.PRNGKey(1))
+    _, state = ant
     assert any(leaf.size == 0 for leaf in jax.tree.leaves(state))
     manager = checkpoint.make_manager(tmp_path, keep=1)
     checkpoint.save(manager, 8, state, {"step": 8, "chunk": 1, "wall_time_s": 0.0})
@@ -116,6 +120,56 @@ def test_mjx_ant_state_with_empty_arrays_checkpoints_exactly(tmp_path):
     for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
         assert a.shape == b.shape and a.dtype == b.dtype
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _count_resets(env):
+    """Make `env.reset` count the times it is traced or called."""
+    calls, reset = [], env.reset
+    env.reset = lambda rng: calls.append(1) or reset(rng)
+    return calls
+
+
+def test_init_with_envs_is_init_and_only_refresh_resets_the_envs():
+    trainer = make_train(TINY)
+    key = jax.random.PRNGKey(5)
+    state = jax.jit(trainer.init)(key)
+    parts = jax.jit(trainer.init_with_envs)(key, jax.jit(trainer.env.reset)(trainer.env_key(key)))
+    jax.tree.map(np.testing.assert_array_equal, state, parts)
+    calls = _count_resets(trainer.env)
+    jax.eval_shape(trainer.train_chunk, state)
+    assert not calls  # no reset compiled into the chunk
+    jax.eval_shape(trainer.refresh, state)
+    assert len(calls) == 1
+
+
+def test_refresh_gives_finished_envs_new_initial_states_and_leaves_the_running_ones():
+    trainer = make_train(TINY)
+    state, _ = jax.jit(trainer.train_chunk)(jax.jit(trainer.init)(jax.random.PRNGKey(6)))
+    fresh = jax.jit(trainer.env.reset)(trainer.reset_key(state))
+    new = jax.jit(trainer.refresh)(state)
+    info, new_info = state.env_state.info, new.env_state.info
+    np.testing.assert_array_equal(new_info["first_obs"], fresh.obs)
+    assert float(jnp.abs(new_info["first_obs"] - info["first_obs"]).max()) > 0
+    jax.tree.map(np.testing.assert_array_equal, new_info["first_pipeline_state"], fresh.pipeline_state)
+    # What the envs are doing now, and everything learnt, is untouched; the key moves on.
+    np.testing.assert_array_equal(new.env_state.obs, state.env_state.obs)
+    jax.tree.map(np.testing.assert_array_equal, new.env_state.pipeline_state, state.env_state.pipeline_state)
+    jax.tree.map(np.testing.assert_array_equal, new.params, state.params)
+    assert not np.array_equal(new.key, state.key)
+
+
+def test_a_run_compiles_one_env_reset_for_init_and_every_refresh(tmp_path, monkeypatch):
+    from o2v_jax.envs.wrappers import AutoResetWrapper
+    from o2v_jax.run import RunOptions, train
+
+    calls, reset = [], AutoResetWrapper.reset
+    monkeypatch.setattr(AutoResetWrapper, "reset", lambda self, rng: calls.append(1) or reset(self, rng))
+    summary = train(replace(TINY, total_steps=3 * TINY.steps_per_iteration * TINY.chunk_iterations), tmp_path / "r",
+                    RunOptions(progress=False, quiet=True, tensorboard=False))
+    assert summary["steps"] == 3 * TINY.steps_per_iteration * TINY.chunk_iterations
+    # Traced twice: the abstract state (eval_shape), and the one executable init and all
+    # three refreshes share. A refresh that compiled its own reset would trace a third time.
+    assert len(calls) == 2
 
 
 def test_minibatch_step_is_optax_adam_on_the_param_tree():

@@ -49,7 +49,7 @@ def one_device_run(tmp_path_factory):
     return config, out
 
 
-# The same run as `run.train` makes it (seed keys, vmapped init and chunks), on a 4-device mesh.
+# The same run as `run.train` makes it (seed keys, vmapped init, chunks and refreshes), on a 4-device mesh.
 FOUR_DEVICES = textwrap.dedent("""
     import json, sys
     import jax
@@ -66,8 +66,10 @@ FOUR_DEVICES = textwrap.dedent("""
     state = jax.jit(jax.vmap(trainer.init), out_shardings=shard)(keys)
     compiled = jax.jit(jax.vmap(trainer.train_chunk), in_shardings=(shard,),
                        out_shardings=(shard, sharding.replicated(mesh))).lower(state).compile()
+    refresh = jax.jit(jax.vmap(trainer.refresh), out_shardings=shard)
     for _ in range(config.num_chunks):
         state, _ = compiled(state)
+        state = refresh(state)
     obs = state.env_state.obs
     policy = jax.device_get({"params": state.params, "obs_stats": state.obs_stats})
     open(sys.argv[2], "wb").write(serialization.to_bytes(policy))

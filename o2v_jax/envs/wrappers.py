@@ -5,8 +5,9 @@ Brax's own wrappers have two habits we change:
   them weak-typed, so a jitted function fed the state traces twice. Every state leaving these
   wrappers has its weak types stripped.
 - `AutoResetWrapper` always resets an env to the first state it ever sampled. Here the cached
-  reset state is refreshed once per iteration (`refresh_resets`), so episodes keep seeing new
-  initial states at no per-step cost.
+  reset states can be replaced (`with_initial_states`); the trainer does it between chunks
+  with a fresh reset, so episodes keep seeing new initial states at no per-step cost and no
+  reset is compiled into the training chunk.
 The pre-reset observation of each step is kept as `info['final_obs']` so time limits can be
 bootstrapped from the true last state.
 """
@@ -49,13 +50,17 @@ class AutoResetWrapper(Wrapper):
         obs = _where_done(done, state.info["first_obs"], state.obs)
         return strip_weak_types(state.replace(pipeline_state=pipeline_state, obs=obs))
 
-    def refresh_resets(self, state: State, rng: jax.Array) -> State:
-        """Resample the cached initial states (envs mid-episode are untouched)."""
-        fresh = self.env.reset(rng)
+    def with_initial_states(self, state: State, fresh: State) -> State:
+        """Finished envs restart from `fresh` (a reset state) from now on; envs mid-episode
+        are untouched."""
         info = dict(state.info)
         info["first_pipeline_state"] = fresh.pipeline_state
         info["first_obs"] = fresh.obs
         return strip_weak_types(state.replace(info=info))
+
+    def refresh_resets(self, state: State, rng: jax.Array) -> State:
+        """Resample the cached initial states (envs mid-episode are untouched)."""
+        return self.with_initial_states(state, self.env.reset(rng))
 
 
 def wrap_for_training(env: Env, num_envs: int, episode_length: int, action_repeat: int) -> AutoResetWrapper:
