@@ -42,8 +42,11 @@ def episode_rollout(trainer, episodes: int, deterministic: bool, record: bool = 
             nxt = env.step(env_state, jnp.clip(action, -1.0, 1.0))
             option = extras.get("option", jnp.zeros((episodes,), jnp.int32))
             new_segment = (option != last_option).astype(jnp.float32)
+            # An ended episode keeps stepping un-reset until the scan ends, and its physics may
+            # blow up (inverted_double_pendulum's does): `where`, not `alive *`, as 0 * nan = nan.
+            reward = jnp.where(alive > 0, nxt.reward, 0.0)
             carry = (nxt, agent.next_carry(agent_carry, extras, jnp.zeros((episodes,), jnp.float32)),
-                     alive * (1.0 - nxt.done), ret + alive * nxt.reward, length + alive * config.action_repeat,
+                     alive * (1.0 - nxt.done), ret + reward, length + alive * config.action_repeat,
                      segments + alive * new_segment, option)
             trace = None
             if record:

@@ -4,6 +4,7 @@ import json
 from dataclasses import replace
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -71,6 +72,27 @@ def test_evaluate_matches_a_plain_python_loop_over_load_policy(trained_run, caps
                 steps += 1
             assert total == pytest.approx(record["returns"][seed_index][episode], abs=1e-3)
     assert record["mean_option_duration"] == pytest.approx(steps / segments)
+
+
+class EndsAtFirstGoal(PointGoals):
+    """Terminates on reaching the first goal; every reward after the end is nan, as a
+    blown-up physics' would be (the evaluation keeps stepping ended episodes)."""
+
+    def step(self, state, action):
+        nxt = super().step(state, action)
+        reached = nxt.metrics["goals_reached"] > state.metrics["goals_reached"]
+        return nxt.replace(reward=jnp.where(state.done > 0, jnp.nan, nxt.reward),
+                           done=jnp.maximum(state.done, reached.astype(jnp.float32)))
+
+
+def test_evaluate_counts_nothing_an_episode_earns_after_its_end(trained_run, monkeypatch):
+    monkeypatch.setattr("o2v_jax.envs.make_env", lambda name, **kwargs: EndsAtFirstGoal())
+    record = evaluate_cli.evaluate(trained_run, episodes=EPISODES, deterministic=True, write=False)
+    returns = np.array(record["returns"])
+    assert np.all(np.isfinite(returns)), returns
+    assert record["mean_episode_length"] < 50  # the episodes did end early
+    # What is left is the progress to the first goal plus its bonus: at most ~2.4 + 1.
+    assert np.all((returns > 0.5) & (returns < 3.5)), returns
 
 
 def test_evaluate_of_a_missing_run_is_one_clear_line(tmp_path, capsys):
