@@ -93,6 +93,10 @@ class TrainConfig:
     gae_horizon: int = 0
     """Cut GAE into segments of this many steps, each bootstrapping from its last value (Brax
     PPO's unroll_length); 0: one segment per unroll. Must divide unroll_length."""
+    step_metrics: bool = False
+    """Log losses, KL and clip fractions as means over every minibatch step (as Brax and SB3
+    do; ~15% slower steps for O2V). Default: once per iteration, after the update, at the
+    updated parameters on up to 65,536 rows of the batch."""
     iterations_per_chunk: int = 0
     """Iterations per jitted chunk between host logs; 0 picks about 20 log points per run."""
     seed: int = 0

@@ -174,13 +174,28 @@ class Trainer:
             terms, metrics = self.agent.loss_terms(unravel(flat), batch, hparams, key)
             return sum(terms[g] for g in groups), metrics
 
-        (loss, metrics), flat_grads = jax.value_and_grad(loss_fn, has_aux=True)(flat_params)
+        if self.config.step_metrics:
+            (loss, metrics), flat_grads = jax.value_and_grad(loss_fn, has_aux=True)(flat_params)
+            metrics = dict(metrics, loss=loss)
+        else:
+            # Only the gradient: the loss values and diagnostics (KL, clip fractions) are
+            # reductions of their own, ~15% of O2V's kernels per step; `diagnostics` computes
+            # them once per iteration instead.
+            (flat_grads, _), metrics = jax.grad(loss_fn, has_aux=True)(flat_params), {}
         flat_grads, grad_norm = clip_by_global_norm(flat_grads, hparams.max_grad_norm)
         updates, opt_state = self.optimizer.update(flat_grads, opt_state)
         if self.frozen:
             updates = updates * ravel_pytree(freeze(jax.tree.map(jnp.ones_like, unravel(flat_params)), self.frozen))[0]
         flat_params = flat_params - hparams.learning_rate * updates
-        return (flat_params, opt_state), dict(metrics, loss=loss, grad_norm=grad_norm)
+        return (flat_params, opt_state), dict(metrics, grad_norm=grad_norm)
+
+    def diagnostics(self, params, batch: Minibatch, hparams, key) -> dict:
+        """The agent's loss terms and metrics at `params` on up to DIAGNOSTIC_ROWS rows of the
+        batch (every stride-th: all envs and times alike)."""
+        stride = max(1, self.config.batch_size // DIAGNOSTIC_ROWS)
+        rows = jax.tree.map(lambda x: x[::stride][:DIAGNOSTIC_ROWS], batch)
+        terms, metrics = self.agent.loss_terms(params, rows, hparams, key)
+        return dict(metrics, loss=sum(terms.values()))
 
     def epoch(self, groups, hparams, unravel, batch, carry, key):
         cfg = self.config
@@ -205,7 +220,10 @@ class Trainer:
             carry, metrics = jax.lax.scan(body, carry, jax.random.split(k, self.config.num_epochs))
             all_metrics.append(jax.tree.map(jnp.mean, metrics))
         merged = jax.tree.map(lambda *m: jnp.mean(jnp.stack(m)), *all_metrics)
-        return unravel(carry[0]), carry[1], merged
+        params = unravel(carry[0])
+        if not self.config.step_metrics:
+            merged.update(self.diagnostics(params, batch, hparams, jax.random.fold_in(key, len(phases))))
+        return params, carry[1], merged
 
     # ---- one iteration --------------------------------------------------------------------
     def iteration(self, state: TrainState, _=None):
@@ -269,6 +287,11 @@ class Trainer:
             return self.refresh(state), metrics
 
         return jax.lax.scan(chunk, self.init(key, hparams), None, length=self.config.num_chunks)
+
+
+# Rows of the batch the after-update diagnostics are computed on: all of the paper protocol's
+# 8,192, a fifth of the GPU preset's 327,680.
+DIAGNOSTIC_ROWS = 65_536
 
 
 def freeze(updates, names: tuple[str, ...]):

@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-detach-embeddings", action="store_true", help="let decoder/critic gradients reach the embeddings")
     p.add_argument("--no-bootstrap-truncation", action="store_true", help="treat time limits as terminal (authors)")
     p.add_argument("--no-normalize-observations", action="store_true")
+    p.add_argument("--step-metrics", action="store_true",
+                   help="losses, KL, clip fractions as means over every minibatch step (slower) instead of "
+                        "once after each update")
     p.add_argument("--no-progress", action="store_true", help="plain log lines instead of a progress bar")
     g = p.add_argument_group("checkpoints and logging")
     g.add_argument("--resume", metavar="RUN_DIR", default=None,
@@ -106,6 +109,8 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
         changes["bootstrap_truncation"] = False
     if args.no_normalize_observations:
         changes["normalize_observations"] = False
+    if args.step_metrics:
+        changes["step_metrics"] = True
     if args.transfer is not None:
         from o2v_jax.envs.dmc import TRANSFER_PAIRS
 

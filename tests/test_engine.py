@@ -172,6 +172,41 @@ def test_a_run_compiles_one_env_reset_for_init_and_every_refresh(tmp_path, monke
     assert len(calls) == 2
 
 
+def _state_and_batch(trainer, hp):
+    """An initial state and the flat batch of its first rollout (advantages from zero bootstraps)."""
+    from o2v_jax.agents.base import Minibatch
+    from o2v_jax.engine import _flatten_time
+
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    _, traj, _ = jax.jit(trainer.rollout)(state, jax.random.PRNGKey(1))
+    targets = trainer.agent.targets(traj.reward, traj.termination, traj.episode_end, traj.extras,
+                                    jnp.zeros_like(traj.reward), hp, True)
+    batch = Minibatch(obs=_flatten_time(traj.obs), action=_flatten_time(traj.action),
+                      extras=_flatten_time(traj.extras), targets=_flatten_time(targets))
+    return state, batch
+
+
+def test_logged_losses_are_those_of_the_updated_params_and_leave_the_update_alone():
+    """Default: the minibatch steps take only gradients and the losses, KL and clip fractions
+    are computed once, at the updated parameters; --step-metrics means them over the steps.
+    Either way the update itself is the same."""
+    hp = TINY.hparams.as_arrays()
+    fast, slow = make_train(TINY), make_train(replace(TINY, step_metrics=True))
+    state, batch = _state_and_batch(fast, hp)
+    key = jax.random.PRNGKey(3)
+    params, _, metrics = jax.jit(fast.update)(state.params, state.opt_state, batch, hp, key)
+    params_slow, _, metrics_slow = jax.jit(slow.update)(state.params, state.opt_state, batch, hp, key)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), params, params_slow)
+    assert set(metrics) == set(metrics_slow)
+    terms, direct = fast.agent.loss_terms(params, batch, hp, key)  # TINY's 128 rows: all of them
+    for name in ("option_pg_loss", "action_value_loss", "option_entropy", "action_approx_kl", "option_clip_frac"):
+        np.testing.assert_allclose(metrics[name], direct[name], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(metrics["loss"], terms["option"] + terms["action"], rtol=1e-5)
+    # After 2 epochs the policy has moved from the behaviour policy: the KL at the end exceeds
+    # the mean over steps, whose first step is at the behaviour parameters (KL 0).
+    assert float(metrics["action_approx_kl"]) > float(metrics_slow["action_approx_kl"]) > 0
+
+
 def test_minibatch_step_is_optax_adam_on_the_param_tree():
     """The engine's flat-vector Adam step (clipping, learning rate, frozen embeddings) against
     optax's clip_by_global_norm + scale_by_adam applied leaf by leaf to the param tree."""
@@ -179,18 +214,9 @@ def test_minibatch_step_is_optax_adam_on_the_param_tree():
 
     from jax.flatten_util import ravel_pytree
 
-    from o2v_jax.agents.base import Minibatch
-    from o2v_jax.engine import _flatten_time
-
     hp = HParams(learning_rate=1e-2, max_grad_norm=0.05).as_arrays()  # small norm: clipping active
     trainer = make_train(TINY, frozen=("option_embeddings",))
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-    _, traj, _ = jax.jit(trainer.rollout)(state, jax.random.PRNGKey(1))
-    extras = _flatten_time(traj.extras)
-    targets = trainer.agent.targets(traj.reward, traj.termination, traj.episode_end, traj.extras,
-                                    jnp.zeros_like(traj.reward), hp, True)
-    batch = Minibatch(obs=_flatten_time(traj.obs), action=_flatten_time(traj.action), extras=extras,
-                      targets=_flatten_time(targets))
+    state, batch = _state_and_batch(trainer, hp)
     groups, key = tuple(trainer.agent.loss_groups), jax.random.PRNGKey(2)
     flat, unravel = ravel_pytree(state.params)
     step = jax.jit(lambda c, xs: trainer.minibatch_step(groups, hp, unravel, c, xs))
