@@ -158,20 +158,6 @@ def test_refresh_gives_finished_envs_new_initial_states_and_leaves_the_running_o
     assert not np.array_equal(new.key, state.key)
 
 
-def test_a_run_compiles_one_env_reset_for_init_and_every_refresh(tmp_path, monkeypatch):
-    from o2v_jax.envs.wrappers import AutoResetWrapper
-    from o2v_jax.run import RunOptions, train
-
-    calls, reset = [], AutoResetWrapper.reset
-    monkeypatch.setattr(AutoResetWrapper, "reset", lambda self, rng: calls.append(1) or reset(self, rng))
-    summary = train(replace(TINY, total_steps=3 * TINY.steps_per_iteration * TINY.chunk_iterations), tmp_path / "r",
-                    RunOptions(progress=False, quiet=True, tensorboard=False))
-    assert summary["steps"] == 3 * TINY.steps_per_iteration * TINY.chunk_iterations
-    # Traced twice: the abstract state (eval_shape), and the one executable init and all
-    # three refreshes share. A refresh that compiled its own reset would trace a third time.
-    assert len(calls) == 2
-
-
 def _state_and_batch(trainer, hp):
     """An initial state and the flat batch of its first rollout (advantages from zero bootstraps)."""
     from o2v_jax.agents.base import Minibatch

@@ -43,10 +43,25 @@ def one_device_run(tmp_path_factory):
     from o2v_jax.run import RunOptions, train
     from o2v_jax.train import build_parser, config_from_args
 
+    from o2v_jax.envs.wrappers import AutoResetWrapper
+
     out = tmp_path_factory.mktemp("sharding") / "single"
     config = config_from_args(build_parser().parse_args([*TINY, "--total-steps", str(TINY_STEPS)]), accelerator=False)
-    train(config, out, RunOptions(progress=False, quiet=True, tensorboard=False))
-    return config, out
+    reset, reset_traces = AutoResetWrapper.reset, []
+    AutoResetWrapper.reset = lambda self, rng: reset_traces.append(1) or reset(self, rng)
+    try:
+        train(config, out, RunOptions(progress=False, quiet=True, tensorboard=False))
+    finally:
+        AutoResetWrapper.reset = reset
+    return config, out, len(reset_traces)
+
+
+def test_a_run_compiles_one_env_reset_for_init_and_every_refresh(one_device_run):
+    config, _, reset_traces = one_device_run
+    assert config.num_chunks == 2
+    # Traced twice: for the abstract state (eval_shape), and for the one executable that init
+    # and both refreshes share. A refresh that compiled its own reset would trace it again.
+    assert reset_traces == 2
 
 
 # The same run as `run.train` makes it (seed keys, vmapped init, chunks and refreshes), on a 4-device mesh.
@@ -88,7 +103,7 @@ def _assert_close(a, b):
 
 
 def test_four_devices_compute_what_one_device_computes(one_device_run, tmp_path):
-    config, single = one_device_run
+    config, single, _ = one_device_run
     proc = subprocess.run([sys.executable, "-c", FOUR_DEVICES, str(single / "config.json"), str(tmp_path / "p")],
                           capture_output=True, text=True, env=_env(4), timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -104,7 +119,7 @@ def test_four_devices_compute_what_one_device_computes(one_device_run, tmp_path)
 def test_two_processes_with_a_resume_agree_with_one_process(one_device_run, tmp_path):
     """Two processes over loopback (one CPU device each) train half the run, stop, resume from
     their checkpoint and finish; the reference ran straight through on one device."""
-    config, single = one_device_run
+    config, single, _ = one_device_run
     multi = tmp_path / "multi"
     half = TINY_STEPS // 2
     for steps, resume in ((half, []), (TINY_STEPS, ["--resume", str(multi)])):
