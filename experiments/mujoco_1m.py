@@ -250,6 +250,8 @@ def main(argv=None) -> int:
     p.add_argument("--runs-dir", default="runs/mujoco_1m")
     p.add_argument("--params-only", action="store_true", help="record parameter counts of every task x algo")
     p.add_argument("--report", action="store_true", help="only rebuild the README table and plots")
+    p.add_argument("--re-eval", action="store_true",
+                   help="recompute the deterministic eval of pairs already run, from their run directories")
     args = p.parse_args(argv)
     from o2v_jax.agents import AGENT_NAMES
     from o2v_jax.envs import ENV_NAMES
@@ -277,6 +279,21 @@ def main(argv=None) -> int:
         return 0
     from o2v_jax import presets
 
+    if args.re_eval:
+        from o2v_jax.evaluate import evaluate
+
+        for task in args.tasks:
+            for algo in args.algos:
+                key, run = f"{task}/{algo}", Path(args.runs_dir) / f"{task}-{algo}"
+                if key not in record["pairs"] or not run.exists():
+                    print(f"{key}: no result or no run directory {run}, skipped", flush=True)
+                    continue
+                ev = evaluate(run, episodes=args.eval_episodes, deterministic=True, write=True)
+                record["pairs"][key]["eval_return"] = ev["mean_return_per_seed"]
+                print(f"{key}: eval {fmt(mean_se(ev['mean_return_per_seed'])['mean'])}", flush=True)
+        save(record, out)
+        report(record, readme, plots)
+        return 0
     if args.params_only:
         for task in args.tasks:
             record["param_counts"][task] = {a: count_params(presets.paper(task, a, args.num_envs)) for a in args.algos}
