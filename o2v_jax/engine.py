@@ -121,7 +121,7 @@ class Trainer:
     def refresh_resets(self, state: TrainState, fresh_env_state) -> TrainState:
         """Finished envs restart from `fresh_env_state` (= `env.reset(reset_key(state))`) from
         now on; envs mid-episode are untouched. Done between chunks, not inside them: an MJX
-        reset compiles as much physics as a step (a quarter of an ant chunk's CPU compile)."""
+        reset compiles much of a step's physics (9-25% of an ant chunk's CPU compile)."""
         return state.replace(env_state=self.env.with_initial_states(state.env_state, fresh_env_state),
                              key=jax.random.split(state.key)[1])
 
@@ -179,8 +179,8 @@ class Trainer:
             metrics = dict(metrics, loss=loss)
         else:
             # Only the gradient: the loss values and diagnostics (KL, clip fractions) are
-            # reductions of their own, ~15% of O2V's kernels per step; `diagnostics` computes
-            # them once per iteration instead.
+            # reductions of their own, ~15% of O2V's launching instructions per step (CPU
+            # count); `diagnostics` computes them once per iteration instead.
             (flat_grads, _), metrics = jax.grad(loss_fn, has_aux=True)(flat_params), {}
         flat_grads, grad_norm = clip_by_global_norm(flat_grads, hparams.max_grad_norm)
         updates, opt_state = self.optimizer.update(flat_grads, opt_state)

@@ -224,7 +224,6 @@ class _HostSteps:
     switch, so the physics' reset compiles once per task (and never inside the chunk)."""
 
     def __init__(self, trainer, shardings, mesh):
-        self.trainer = trainer
         replicated = sharding.replicated(mesh)
         self._env_keys = jax.jit(jax.vmap(trainer.env_key), out_shardings=replicated)
         self._reset_keys = jax.jit(jax.vmap(trainer.reset_key), out_shardings=replicated)
