@@ -67,7 +67,7 @@ def synthetic_batch(trainer, params, size: int, key):
     return Minibatch(obs=obs, action=action, extras=extras, targets=jax.tree.map(lambda x: x[0], targets))
 
 
-def measure(algo: str, env: str, num_options: int, minibatch: int | None, repeats: int) -> dict:
+def measure(algo: str, env: str, num_options: int, minibatch: int | None, repeats: int) -> list[dict]:
     import jax
     from jax.flatten_util import ravel_pytree
 
