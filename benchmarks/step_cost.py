@@ -87,7 +87,7 @@ def measure(algo: str, env: str, num_options: int, minibatch: int | None, repeat
     phases = [tuple(trainer.agent.loss_groups)] if config.update_mode == "joint" else \
         [(g,) for g in trainer.agent.loss_groups]
     for groups in phases:
-        step = jax.jit(lambda c, xs, g=groups: trainer.minibatch_step(g, hparams, unravel, c, xs))
+        step = jax.jit(lambda c, xs, g=groups: trainer.minibatch_step(g, hparams, unravel, None, c, xs))
         carry = (flat_params, opt_state)
         xs = (batch, jax.random.PRNGKey(2))
         t0 = time.perf_counter()

@@ -95,8 +95,8 @@ class TrainConfig:
     PPO's unroll_length); 0: one segment per unroll. Must divide unroll_length."""
     step_metrics: bool = False
     """Log losses, KL and clip fractions as means over every minibatch step (as Brax and SB3
-    do; ~15% more kernels per O2V step, counted on CPU). Default: once per iteration, after the update, at the
-    updated parameters on up to 65,536 rows of the batch."""
+    do; ~15% more kernels per O2V step, counted on CPU). Default: once per iteration, after
+    the update, at the updated parameters on up to 65,536 rows of the batch."""
     iterations_per_chunk: int = 0
     """Iterations per jitted chunk between host logs; 0 picks about 20 log points per run."""
     seed: int = 0

@@ -163,10 +163,17 @@ class Trainer:
         return carry, traj, jax.tree.map(jnp.sum, finished)
 
     # ---- update ---------------------------------------------------------------------------
-    def minibatch_step(self, groups, hparams, unravel, carry, xs):
+    def frozen_mask(self, params):
+        """[P] 0 where a parameter is frozen, 1 elsewhere, in `ravel_pytree(params)` order;
+        None when nothing is frozen."""
+        if not self.frozen:
+            return None
+        return ravel_pytree(freeze(jax.tree.map(jnp.ones_like, params), self.frozen))[0]
+
+    def minibatch_step(self, groups, hparams, unravel, frozen_mask, carry, xs):
         """One Adam step. The update carries all parameters as one flat vector [P] (`unravel`
-        rebuilds the tree inside the loss): clipping, Adam, the frozen mask and the step are a
-        handful of kernels instead of a handful per parameter array (O2V has ~50)."""
+        rebuilds the tree inside the loss): clipping, Adam, the frozen mask (`frozen_mask`) and
+        the step are a handful of kernels instead of a handful per parameter array (O2V has ~50)."""
         flat_params, opt_state = carry  # [P], Adam's moments of [P]
         batch, key = xs
 
@@ -184,8 +191,8 @@ class Trainer:
             (flat_grads, _), metrics = jax.grad(loss_fn, has_aux=True)(flat_params), {}
         flat_grads, grad_norm = clip_by_global_norm(flat_grads, hparams.max_grad_norm)
         updates, opt_state = self.optimizer.update(flat_grads, opt_state)
-        if self.frozen:
-            updates = updates * ravel_pytree(freeze(jax.tree.map(jnp.ones_like, unravel(flat_params)), self.frozen))[0]
+        if frozen_mask is not None:
+            updates = updates * frozen_mask
         flat_params = flat_params - hparams.learning_rate * updates
         return (flat_params, opt_state), dict(metrics, grad_norm=grad_norm)
 
@@ -197,7 +204,7 @@ class Trainer:
         terms, metrics = self.agent.loss_terms(params, rows, hparams, key)
         return dict(metrics, loss=sum(terms.values()))
 
-    def epoch(self, groups, hparams, unravel, batch, carry, key):
+    def epoch(self, groups, hparams, unravel, frozen_mask, batch, carry, key):
         cfg = self.config
         k_perm, k_mb = jax.random.split(key)
         perm = jax.random.permutation(k_perm, cfg.batch_size)
@@ -205,7 +212,7 @@ class Trainer:
         # Every device takes its share of every minibatch (a no-op on one device).
         shuffled = sharding.constrain_batch(shuffled, self.mesh, axis=1)
         keys = jax.random.split(k_mb, cfg.num_minibatches)
-        step = lambda c, xs: self.minibatch_step(groups, hparams, unravel, c, xs)
+        step = lambda c, xs: self.minibatch_step(groups, hparams, unravel, frozen_mask, c, xs)
         return jax.lax.scan(step, carry, (shuffled, keys))
 
     def update(self, params, opt_state, batch: Minibatch, hparams, key):
@@ -214,9 +221,10 @@ class Trainer:
         else:
             phases = tuple((g,) for g in self.agent.loss_groups)
         flat_params, unravel = ravel_pytree(params)
+        frozen_mask = self.frozen_mask(params)
         carry, all_metrics = (flat_params, opt_state), []
         for groups, k in zip(phases, jax.random.split(key, len(phases))):
-            body = lambda c, kk: self.epoch(groups, hparams, unravel, batch, c, kk)
+            body = lambda c, kk: self.epoch(groups, hparams, unravel, frozen_mask, batch, c, kk)
             carry, metrics = jax.lax.scan(body, carry, jax.random.split(k, self.config.num_epochs))
             all_metrics.append(jax.tree.map(jnp.mean, metrics))
         merged = jax.tree.map(lambda *m: jnp.mean(jnp.stack(m)), *all_metrics)

@@ -64,8 +64,8 @@ def test_wrapped_state_types_are_stable_and_time_limit_truncates():
     # The observation is the reset one; the pre-reset one is kept for bootstrapping.
     np.testing.assert_allclose(s.obs, s0.info["first_obs"])
     np.testing.assert_allclose(s.info["final_obs"], before.obs, atol=1e-6)  # zero action: no movement
-    # refresh_resets draws new initial states
-    r = jax.jit(env.refresh_resets)(s, jax.random.PRNGKey(7))
+    # with_initial_states swaps in new initial states from a fresh reset
+    r = jax.jit(env.with_initial_states)(s, jax.jit(env.reset)(jax.random.PRNGKey(7)))
     assert float(jnp.abs(r.info["first_obs"] - s.info["first_obs"]).max()) > 0
 
 

@@ -58,10 +58,6 @@ class AutoResetWrapper(Wrapper):
         info["first_obs"] = fresh.obs
         return strip_weak_types(state.replace(info=info))
 
-    def refresh_resets(self, state: State, rng: jax.Array) -> State:
-        """Resample the cached initial states (envs mid-episode are untouched)."""
-        return self.with_initial_states(state, self.env.reset(rng))
-
 
 def wrap_for_training(env: Env, num_envs: int, episode_length: int, action_repeat: int) -> AutoResetWrapper:
     """Time limit -> vmap over num_envs -> auto-reset (the outermost layer)."""
