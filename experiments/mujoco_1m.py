@@ -105,6 +105,11 @@ def train_fresh(config, out: Path, **options) -> tuple[dict, list[dict]]:
     return summary, records
 
 
+def run_dir(runs_dir, task: str, algo: str) -> Path:
+    """Where a pair's run lives (its checkpoints and metrics; --re-eval reads it back)."""
+    return Path(runs_dir) / f"{task}-{algo}"
+
+
 def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
     import jax
 
@@ -112,7 +117,7 @@ def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
     from o2v_jax.evaluate import evaluate
 
     config = replace(presets.paper(task, algo, args.num_envs), num_seeds=args.seeds, total_steps=args.steps)
-    out = runs_dir / f"{task}-{algo}"
+    out = run_dir(runs_dir, task, algo)
     t0 = time.perf_counter()
     summary, records = train_fresh(config, out)
     finals = final_returns(records, config.steps_total, PROTOCOL["final_window"])
@@ -284,7 +289,7 @@ def main(argv=None) -> int:
 
         for task in args.tasks:
             for algo in args.algos:
-                key, run = f"{task}/{algo}", Path(args.runs_dir) / f"{task}-{algo}"
+                key, run = f"{task}/{algo}", run_dir(args.runs_dir, task, algo)
                 if key not in record["pairs"] or not run.exists():
                     print(f"{key}: no result or no run directory {run}, skipped", flush=True)
                     continue

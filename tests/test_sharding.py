@@ -41,19 +41,16 @@ TINY_STEPS = 512  # 4 iterations of 128 env steps, 2 chunks
 @pytest.fixture(scope="module")
 def one_device_run(tmp_path_factory):
     """The tiny run in this process, on its one CPU device: the reference."""
+    from o2v_jax.envs.wrappers import AutoResetWrapper
     from o2v_jax.run import RunOptions, train
     from o2v_jax.train import build_parser, config_from_args
-
-    from o2v_jax.envs.wrappers import AutoResetWrapper
 
     out = tmp_path_factory.mktemp("sharding") / "single"
     config = config_from_args(build_parser().parse_args([*TINY, "--total-steps", str(TINY_STEPS)]), accelerator=False)
     reset, reset_traces = AutoResetWrapper.reset, []
-    AutoResetWrapper.reset = lambda self, rng: reset_traces.append(1) or reset(self, rng)
-    try:
+    with pytest.MonkeyPatch.context() as patch:  # the function-scoped fixture can't serve a module fixture
+        patch.setattr(AutoResetWrapper, "reset", lambda self, rng: reset_traces.append(1) or reset(self, rng))
         train(config, out, RunOptions(progress=False, quiet=True, tensorboard=False))
-    finally:
-        AutoResetWrapper.reset = reset
     return config, out, len(reset_traces)
 
 
