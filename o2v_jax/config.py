@@ -93,6 +93,10 @@ class TrainConfig:
     gae_horizon: int = 0
     """Cut GAE into segments of this many steps, each bootstrapping from its last value (Brax
     PPO's unroll_length); 0: one segment per unroll. Must divide unroll_length."""
+    recompute_advantages: bool = False
+    """Recompute each minibatch's GAE targets with the current parameters at every minibatch
+    step, over whole gae_horizon segments, advantages standardised per minibatch (Brax PPO);
+    False: once per rollout, at the acting parameters (cleanrl, SB3). o2v and ppo only."""
     step_metrics: bool = False
     """Log losses, KL and clip fractions as means over every minibatch step (as Brax and SB3
     do; ~15% more kernels per O2V step, counted on CPU). Default: once per iteration, after
@@ -186,6 +190,18 @@ def validate(config: TrainConfig) -> None:
         raise ConfigError(f"unknown actor_activation {config.actor_activation!r}; valid: {', '.join(ACTIVATIONS)}")
     if config.gae_horizon < 0 or (config.gae_horizon and config.unroll_length % config.gae_horizon):
         raise ConfigError(f"gae_horizon {config.gae_horizon} must be 0 or divide unroll_length {config.unroll_length}")
+    if config.recompute_advantages:
+        from o2v_jax.agents import VALUE_RECOMPUTING
+
+        if config.algo not in VALUE_RECOMPUTING:
+            raise ConfigError(f"recompute_advantages: algo {config.algo!r} cannot recompute its values; "
+                              f"supported: {', '.join(VALUE_RECOMPUTING)}")
+        if not config.gae_horizon:
+            raise ConfigError("recompute_advantages needs gae_horizon > 0 (the segments a minibatch holds)")
+        segments = config.batch_size // config.gae_horizon
+        if segments % config.num_minibatches:
+            raise ConfigError(f"recompute_advantages: {segments} segments of gae_horizon {config.gae_horizon} steps "
+                              f"are not divisible by num_minibatches = {config.num_minibatches}")
     if config.critic_activation not in ACTIVATIONS:
         raise ConfigError(f"unknown critic_activation {config.critic_activation!r}; valid: {', '.join(ACTIVATIONS)}")
     if config.batch_size % config.num_minibatches:

@@ -48,6 +48,26 @@ class Transition(NamedTuple):
     extras: dict  # agent's, [T, B]
 
 
+class Segments(NamedTuple):
+    """The batch as whole GAE segments of `gae_horizon` steps of one env, for targets
+    recomputed at every minibatch step (config.recompute_advantages)."""
+
+    obs: jax.Array  # [S, h, obs] normalised
+    next_obs: jax.Array  # [S, h, obs] normalised true next observation (before any auto-reset)
+    action: jax.Array  # [S, h, act]
+    extras: dict  # agent's, [S, h], recorded at acting time
+    reward: jax.Array  # [S, h] scaled
+    termination: jax.Array  # [S, h] 1: no bootstrap from next_obs
+    episode_end: jax.Array  # [S, h] 1: the GAE recursion stops here
+
+
+def to_segments(x: jax.Array, horizon: int) -> jax.Array:
+    """[T, B, ...] -> [T/h * B, h, ...]: each row holds `horizon` consecutive steps of one env."""
+    t, b = x.shape[:2]
+    x = x.reshape((t // horizon, horizon, b) + x.shape[2:])
+    return jnp.swapaxes(x, 1, 2).reshape((t // horizon * b, horizon) + x.shape[3:])
+
+
 class RolloutCarry(NamedTuple):
     env_state: Any
     agent_carry: Any
@@ -64,6 +84,11 @@ def gae_cuts(episode_end: jax.Array, horizon: int) -> jax.Array:
         return episode_end
     segment_end = (jnp.arange(episode_end.shape[0]) % horizon == horizon - 1)[:, None]
     return jnp.maximum(episode_end, segment_end.astype(episode_end.dtype))
+
+
+def _leading(batch) -> int:
+    """Rows of a batch (steps of a Minibatch, segments of Segments)."""
+    return jax.tree.leaves(batch)[0].shape[0]
 
 
 def clip_by_global_norm(grads, max_norm):
@@ -178,7 +203,8 @@ class Trainer:
         batch, key = xs
 
         def loss_fn(flat):
-            terms, metrics = self.agent.loss_terms(unravel(flat), batch, hparams, key)
+            params = unravel(flat)
+            terms, metrics = self.agent.loss_terms(params, self.as_minibatch(params, batch, hparams), hparams, key)
             return sum(terms[g] for g in groups), metrics
 
         if self.config.step_metrics:
@@ -196,18 +222,38 @@ class Trainer:
         flat_params = flat_params - hparams.learning_rate * updates
         return (flat_params, opt_state), dict(metrics, grad_norm=grad_norm)
 
-    def diagnostics(self, params, batch: Minibatch, hparams, key) -> dict:
-        """The agent's loss terms and metrics at `params` on up to DIAGNOSTIC_ROWS rows of the
-        batch (every stride-th: all envs and times alike)."""
-        stride = max(1, self.config.batch_size // DIAGNOSTIC_ROWS)
-        rows = jax.tree.map(lambda x: x[::stride][:DIAGNOSTIC_ROWS], batch)
-        terms, metrics = self.agent.loss_terms(params, rows, hparams, key)
+    def as_minibatch(self, params, batch: Minibatch | Segments, hparams) -> Minibatch:
+        """`batch` itself, or for Segments [M, h] the [M*h] steps with their GAE targets
+        recomputed at `params` (no gradient flows through them), standardised over the M*h."""
+        if isinstance(batch, Minibatch):
+            return batch
+        params = jax.lax.stop_gradient(params)
+        m, h = batch.reward.shape
+        flat = lambda x: x.reshape((m * h,) + x.shape[2:])
+        time_major = lambda x: jnp.swapaxes(x.reshape((m, h) + x.shape[1:]), 0, 1)  # [m*h, ...] -> [h, m, ...]
+        obs, recorded = flat(batch.obs), jax.tree.map(flat, batch.extras)
+        extras = dict(recorded, **self.agent.value_extras(params, obs, recorded))
+        bootstrap = self.agent.bootstrap_values(params, flat(batch.next_obs), extras)
+        targets = self.agent.targets(
+            batch.reward.T, batch.termination.T, batch.episode_end.T, jax.tree.map(time_major, extras),
+            time_major(bootstrap), hparams, self.config.normalize_advantages)
+        targets = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1).reshape(m * h), jax.lax.stop_gradient(targets))
+        return Minibatch(obs=obs, action=flat(batch.action), extras=recorded, targets=targets)
+
+    def diagnostics(self, params, batch: Minibatch | Segments, hparams, key) -> dict:
+        """The agent's loss terms and metrics at `params` on up to DIAGNOSTIC_ROWS steps of the
+        batch (every stride-th row: all envs and times alike)."""
+        per_row = batch.reward.shape[1] if isinstance(batch, Segments) else 1
+        rows_wanted = max(1, DIAGNOSTIC_ROWS // per_row)
+        stride = max(1, _leading(batch) // rows_wanted)
+        rows = jax.tree.map(lambda x: x[::stride][:rows_wanted], batch)
+        terms, metrics = self.agent.loss_terms(params, self.as_minibatch(params, rows, hparams), hparams, key)
         return dict(metrics, loss=sum(terms.values()))
 
     def epoch(self, groups, hparams, unravel, frozen_mask, batch, carry, key):
         cfg = self.config
         k_perm, k_mb = jax.random.split(key)
-        perm = jax.random.permutation(k_perm, cfg.batch_size)
+        perm = jax.random.permutation(k_perm, _leading(batch))
         shuffled = jax.tree.map(lambda x: x[perm].reshape((cfg.num_minibatches, -1) + x.shape[1:]), batch)
         # Every device takes its share of every minibatch (a no-op on one device).
         shuffled = sharding.constrain_batch(shuffled, self.mesh, axis=1)
@@ -233,24 +279,36 @@ class Trainer:
             merged.update(self.diagnostics(params, batch, hparams, jax.random.fold_in(key, len(phases))))
         return params, carry[1], merged
 
+    def make_batch(self, state: TrainState, traj: Transition) -> Minibatch | Segments:
+        """The update's data: steps with targets from the acting parameters, or (with
+        recompute_advantages) whole segments whose targets each minibatch step recomputes."""
+        cfg, hp = self.config, state.hparams
+        obs = self.normalize(state.obs_stats, traj.obs)
+        next_obs = self.normalize(state.obs_stats, traj.next_obs)
+        termination = traj.termination if cfg.bootstrap_truncation else traj.episode_end
+        reward = traj.reward * hp.reward_scaling
+        if cfg.recompute_advantages:
+            seg = lambda x: to_segments(x, cfg.gae_horizon)
+            return Segments(obs=seg(obs), next_obs=seg(next_obs), action=seg(traj.action),
+                            extras=jax.tree.map(seg, traj.extras), reward=seg(reward),
+                            termination=seg(termination), episode_end=seg(traj.episode_end))
+        flat_extras = _flatten_time(traj.extras)
+        bootstrap = self.agent.bootstrap_values(state.params, _flatten_time(next_obs), flat_extras)
+        bootstrap = bootstrap.reshape(traj.reward.shape)
+        targets = self.agent.targets(
+            reward, termination, gae_cuts(traj.episode_end, cfg.gae_horizon), traj.extras, bootstrap, hp,
+            cfg.normalize_advantages,
+        )
+        return Minibatch(obs=_flatten_time(obs), action=_flatten_time(traj.action), extras=flat_extras,
+                         targets=_flatten_time(targets))
+
     # ---- one iteration --------------------------------------------------------------------
     def iteration(self, state: TrainState, _=None):
         cfg, hp = self.config, state.hparams
         key, k_roll, k_update = jax.random.split(state.key, 3)
         carry, traj, finished = self.rollout(state, k_roll)
 
-        obs = self.normalize(state.obs_stats, traj.obs)
-        next_obs = self.normalize(state.obs_stats, traj.next_obs)
-        flat_extras = _flatten_time(traj.extras)
-        bootstrap = self.agent.bootstrap_values(state.params, _flatten_time(next_obs), flat_extras)
-        bootstrap = bootstrap.reshape(traj.reward.shape)
-        termination = traj.termination if cfg.bootstrap_truncation else traj.episode_end
-        targets = self.agent.targets(
-            traj.reward * hp.reward_scaling, termination, gae_cuts(traj.episode_end, cfg.gae_horizon), traj.extras,
-            bootstrap, hp, cfg.normalize_advantages,
-        )
-        batch = Minibatch(obs=_flatten_time(obs), action=_flatten_time(traj.action), extras=flat_extras,
-                          targets=_flatten_time(targets))
+        batch = self.make_batch(state, traj)
         params, opt_state, metrics = self.update(state.params, state.opt_state, batch, hp, k_update)
 
         obs_stats = normalizer.update(state.obs_stats, traj.obs) if cfg.normalize_observations else state.obs_stats

@@ -63,6 +63,9 @@ def check_devices(config, num_devices: int) -> int:
     if config.minibatch_size % n:
         raise ConfigError(f"the minibatch ({config.minibatch_size} samples) must be divisible by the number "
                           f"of devices ({n})")
+    if config.recompute_advantages and (config.minibatch_size // config.gae_horizon) % n:
+        raise ConfigError(f"the minibatch's {config.minibatch_size // config.gae_horizon} segments must be divisible "
+                          f"by the number of devices ({n})")
     return n
 
 

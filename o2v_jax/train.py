@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step-metrics", action="store_true",
                    help="losses, KL, clip fractions as means over every minibatch step (slower) instead of "
                         "once after each update")
+    p.add_argument("--recompute-advantages", action=argparse.BooleanOptionalAction, default=None,
+                   help="recompute GAE targets with the current parameters at every minibatch step over "
+                        "--gae-horizon segments, as Brax PPO does (default: on for --preset brax, else off)")
     p.add_argument("--no-progress", action="store_true", help="plain log lines instead of a progress bar")
     g = p.add_argument_group("checkpoints and logging")
     g.add_argument("--resume", metavar="RUN_DIR", default=None,
@@ -111,6 +114,8 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
         changes["normalize_observations"] = False
     if args.step_metrics:
         changes["step_metrics"] = True
+    if args.recompute_advantages is not None:
+        changes["recompute_advantages"] = args.recompute_advantages
     if args.transfer is not None:
         from o2v_jax.envs.dmc import TRANSFER_PAIRS
 
@@ -132,6 +137,7 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
 
 
 def config_from_args(args: argparse.Namespace, accelerator: bool) -> TrainConfig:
+    from o2v_jax.agents import VALUE_RECOMPUTING
     from o2v_jax.envs import ENV_NAMES
     from o2v_jax.envs.dmc import TRANSFER_PAIRS
     from o2v_jax import presets
@@ -149,6 +155,8 @@ def config_from_args(args: argparse.Namespace, accelerator: bool) -> TrainConfig
         use_gpu = accelerator if args.preset == "auto" else args.preset == "gpu"
         config = preset(env, use_gpu)
     config = replace(config, algo=args.algo or config.algo)
+    if config.recompute_advantages and config.algo not in VALUE_RECOMPUTING:
+        config = replace(config, recompute_advantages=False)  # --preset brax for dac, ppoc, ahp
     changes, hp = _changes_from_args(args)
     config = replace(config, **changes, hparams=replace(config.hparams, **hp))
     if config.transfer_env and not config.transfer_at:

@@ -143,11 +143,14 @@ def test_brax_preset_is_brax_ppo_on_ant():
     assert config.gae_horizon == 5 and config.num_minibatches == 32 and config.num_epochs == 4
     assert config.batch_size // config.num_minibatches == 2048 * 5  # Brax: 2048 unrolls of 5 per minibatch
     assert config.squash_actions and config.state_dependent_std and config.hidden == (32,) * 4
-    assert config.kernel_init == "lecun_uniform"
+    assert config.kernel_init == "lecun_uniform" and config.recompute_advantages
     hp = config.hparams
     assert (hp.discount, hp.reward_scaling, hp.action_entropy_coef, hp.clip_eps, hp.max_grad_norm) == \
         (0.97, 10.0, 1e-2, 0.3, 0.0)
-    assert config_from_args(build_parser().parse_args(["--preset", "brax", "--algo", "dac"]), False).algo == "dac"
+    dac = config_from_args(build_parser().parse_args(["--preset", "brax", "--algo", "dac"]), False)
+    assert dac.algo == "dac" and not dac.recompute_advantages  # DAC's values are not recomputed
+    off = config_from_args(build_parser().parse_args(["--preset", "brax", "--no-recompute-advantages"]), False)
+    assert not off.recompute_advantages
     with pytest.raises(ConfigError, match="preset gpu"):
         config_from_args(build_parser().parse_args(["--preset", "brax", "--algo", "o2v"]), False)
 

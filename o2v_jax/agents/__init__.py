@@ -10,6 +10,9 @@ from o2v_jax.agents.ppoc import make_ppoc_agent
 _FACTORIES = {"o2v": make_o2v_agent, "ppo": make_ppo_agent, "dac": make_dac_agent, "ppoc": make_ppoc_agent,
               "ahp": make_ahp_agent}
 AGENT_NAMES = tuple(sorted(_FACTORIES))
+# Agents with `value_extras` (their values recomputed at the current parameters; config
+# recompute_advantages).
+VALUE_RECOMPUTING = ("o2v", "ppo")
 
 
 def make_agent(config, obs_size: int, action_size: int):
@@ -18,4 +21,4 @@ def make_agent(config, obs_size: int, action_size: int):
     return _FACTORIES[config.algo](config, obs_size, action_size)
 
 
-__all__ = ["AGENT_NAMES", "make_agent", "O2VAgent"]
+__all__ = ["AGENT_NAMES", "VALUE_RECOMPUTING", "make_agent", "O2VAgent"]

@@ -36,6 +36,10 @@ class Agent(Protocol):
     def bootstrap_values(self, params: Params, next_obs: jax.Array, extras: dict) -> jax.Array:
         """Value of the true next state [N] given what was chosen at this step."""
 
+    def value_extras(self, params: Params, obs: jax.Array, extras: dict) -> dict:
+        """Optional: the value entries of `extras` [N] recomputed at `params` (what `targets`
+        reads), for config.recompute_advantages; agents without it cannot use that option."""
+
     def targets(self, rewards, terminations, episode_ends, extras, bootstrap, hparams, normalize) -> dict:
         """[T, B] advantages and returns for each policy of the agent."""
 

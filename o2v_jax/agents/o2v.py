@@ -196,6 +196,13 @@ class O2VAgent(PreviousOptionCarry):
         q = net.apply(params, next_obs, method=net.q_values)
         return option_value(logits, q)
 
+    def value_extras(self, params, obs, extras):
+        net = self.network
+        logits = net.apply(params, obs, extras["prev_option"], extras["is_first"], method=net.option_logits)
+        q = net.apply(params, obs, method=net.q_values)
+        return {"vbar": option_value(logits, q),
+                "q_option": jnp.take_along_axis(q, extras["option"][:, None], axis=-1)[:, 0]}
+
     def targets(self, rewards, terminations, episode_ends, extras, bootstrap, hparams: HParams, normalize: bool):
         return two_mdp_targets(rewards, terminations, episode_ends, extras, bootstrap, hparams, normalize,
                                high_value="vbar", low_value="q_option")

@@ -65,6 +65,9 @@ class PPOAgent:
     def bootstrap_values(self, params, next_obs, extras):
         return self.network.apply(params, next_obs)[1]
 
+    def value_extras(self, params, obs, extras):
+        return {"value": self.network.apply(params, obs)[1]}
+
     def targets(self, rewards, terminations, episode_ends, extras, bootstrap, hparams, normalize: bool):
         est = gae_lib.gae(rewards, extras["value"], bootstrap, terminations, episode_ends, hparams.discount,
                           hparams.gae_lambda)

@@ -1,0 +1,127 @@
+"""recompute_advantages: GAE targets recomputed at the current parameters in every minibatch
+step, over whole segments (Brax PPO's way), checked against Brax's own compute_gae and a
+plain loop."""
+
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from o2v_jax.config import ConfigError, TrainConfig, validate
+from o2v_jax.engine import Segments, make_train, to_segments
+from o2v_jax.presets import preset
+
+PPO = TrainConfig(env="point_goals", algo="ppo", num_envs=4, unroll_length=8, num_minibatches=2, num_epochs=2,
+                  episode_length=50, total_steps=4 * 8 * 2, hidden=(16, 16), critic_hidden=(16, 16),
+                  gae_horizon=4, recompute_advantages=True)
+
+
+def test_to_segments_keeps_each_envs_consecutive_steps():
+    t, b, h = 6, 2, 3
+    x = jnp.arange(t * b).reshape(t, b)  # x[t, b] = 2 t + b
+    seg = np.asarray(to_segments(x, h))
+    # Rows: (steps 0-2 of env 0), (steps 0-2 of env 1), (steps 3-5 of env 0), (steps 3-5 of env 1).
+    np.testing.assert_array_equal(seg, [[0, 2, 4], [1, 3, 5], [6, 8, 10], [7, 9, 11]])
+    assert to_segments(jnp.zeros((t, b, 5)), h).shape == (4, 3, 5)
+
+
+def test_recompute_needs_an_agent_with_values_and_whole_segments_per_minibatch():
+    validate(PPO)
+    validate(replace(PPO, algo="o2v", num_options=2))
+    with pytest.raises(ConfigError, match="algo 'dac' cannot recompute"):
+        validate(replace(PPO, algo="dac"))
+    with pytest.raises(ConfigError, match="needs gae_horizon > 0"):
+        validate(replace(PPO, gae_horizon=0))
+    with pytest.raises(ConfigError, match="8 segments of gae_horizon 4 steps are not divisible by num_minibatches = 16"):
+        validate(replace(PPO, num_minibatches=16))
+
+
+@pytest.fixture(scope="module")
+def ppo_segments():
+    """A PPO trainer with recompute_advantages, its initial state and its first rollout as segments."""
+    trainer = make_train(PPO)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    _, traj, _ = jax.jit(trainer.rollout)(state, jax.random.PRNGKey(1))
+    batch = jax.jit(trainer.make_batch)(state, traj)
+    return trainer, state, batch
+
+
+def test_recomputed_targets_are_brax_compute_gae_at_the_given_params(ppo_segments):
+    """No episode ends in the first 8 of 50 steps, so next_obs[t] is obs[t+1] inside a segment
+    and our lambda-returns must be Brax's `vs` on each segment, at whichever params are given."""
+    from brax.training.agents.ppo.losses import compute_gae
+
+    trainer, state, batch = ppo_segments
+    assert isinstance(batch, Segments) and batch.obs.shape == (8, 4, 4)
+    assert float(jnp.max(batch.episode_end)) == 0.0
+    hp = state.hparams
+    other = jax.tree.map(lambda p: p + 0.3 * jax.random.normal(jax.random.PRNGKey(5), p.shape), state.params)
+    recompute = jax.jit(trainer.as_minibatch)
+    for params in (state.params, other):
+        mb = recompute(params, batch, hp)
+        value = lambda o: trainer.agent.network.apply(params, o)[1]
+        vs, _ = compute_gae(truncation=jnp.zeros((4, 8)), termination=batch.termination.T,
+                            rewards=batch.reward.T, values=value(batch.obs).T,
+                            bootstrap_value=value(batch.next_obs[:, -1]), lambda_=float(hp.gae_lambda),
+                            discount=float(hp.discount))
+        np.testing.assert_allclose(mb.targets["action_ret"].reshape(8, 4), vs.T, rtol=1e-5, atol=1e-5)
+        adv = (vs - value(batch.obs).T).T.reshape(-1)
+        np.testing.assert_allclose(mb.targets["action_adv"], (adv - adv.mean()) / (adv.std() + 1e-8),
+                                   rtol=1e-4, atol=1e-4)
+    moved = recompute(other, batch, hp).targets["action_ret"] - recompute(state.params, batch, hp).targets["action_ret"]
+    assert float(jnp.abs(moved).max()) > 1e-3
+
+
+def test_recomputed_targets_cut_at_episode_ends_like_a_plain_loop(ppo_segments):
+    """Hand-made segments with a truncation (bootstraps from the true final observation) and a
+    termination (no bootstrap) inside them, against a plain Python loop over steps."""
+    trainer, state, batch = ppo_segments
+    rng = np.random.default_rng(0)
+    m, h = batch.reward.shape
+    seg = batch._replace(next_obs=jnp.asarray(rng.normal(size=batch.next_obs.shape), jnp.float32),
+                         reward=jnp.asarray(rng.normal(size=(m, h)), jnp.float32),
+                         episode_end=batch.episode_end.at[0, 1].set(1.0).at[3, 2].set(1.0),
+                         termination=batch.termination.at[3, 2].set(1.0))
+    hp = state.hparams
+    gamma, lam = float(hp.discount), float(hp.gae_lambda)
+    mb = trainer.as_minibatch(state.params, seg, hp)
+    value = lambda o: np.asarray(trainer.agent.network.apply(state.params, o)[1])
+    v, boot = value(seg.obs), value(seg.next_obs)
+    r, end, term = (np.asarray(x) for x in (seg.reward, seg.episode_end, seg.termination))
+    returns = np.zeros((m, h))
+    for i in range(m):
+        later = 0.0
+        for t in reversed(range(h)):
+            cut = t == h - 1 or end[i, t]
+            nxt = boot[i, t] if cut else (1 - lam) * boot[i, t] + lam * later
+            returns[i, t] = r[i, t] + gamma * (1 - term[i, t]) * nxt
+            later = returns[i, t]
+    np.testing.assert_allclose(mb.targets["action_ret"], returns.reshape(-1), rtol=1e-5, atol=1e-5)
+    assert returns[3, 2] == pytest.approx(r[3, 2])  # terminal: the reward alone
+
+
+def test_ppo_with_recomputed_advantages_solves_point_goals():
+    """The point_goals preset (as the other baselines' learning test) with Brax's update: the
+    first chunk's mean (which already learns) under 5, the last three's over 8 of the ~10 an
+    optimal shuttle earns."""
+    config = replace(preset("point_goals", accelerator=False), algo="ppo", gae_horizon=4, recompute_advantages=True)
+    _, metrics = jax.jit(make_train(config).train)(jax.random.PRNGKey(0))
+    returns = np.asarray(metrics["episode_return"])
+    assert returns[0] < 5.0 and returns[-3:].mean() > 8.0, returns
+
+
+def test_o2v_recomputes_its_option_values():
+    """O2V's value_extras are what `act` recorded when evaluated at the acting parameters."""
+    config = replace(PPO, algo="o2v", num_options=3, embed_dim=8, ff_dim=8, first_option_hidden=8)
+    trainer = make_train(config)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    _, traj, _ = jax.jit(trainer.rollout)(state, jax.random.PRNGKey(1))
+    obs = trainer.normalize(state.obs_stats, traj.obs).reshape(-1, 4)
+    extras = jax.tree.map(lambda x: x.reshape(-1), traj.extras)
+    again = trainer.agent.value_extras(state.params, obs, extras)
+    for name in ("vbar", "q_option"):
+        np.testing.assert_allclose(again[name], extras[name], rtol=1e-5, atol=1e-6)
+    state, metrics = jax.jit(trainer.train_chunk)(state)
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params))
