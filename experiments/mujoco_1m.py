@@ -177,6 +177,29 @@ def fmt(x, digits=1):
     return "—" if x is None else f"{x:,.{digits}f}"
 
 
+def write_section(readme: Path, name: str, text: str) -> None:
+    """Replace what lies between `<!-- RESULTS:name -->` and its end marker in `readme`
+    (appending the markers if they are missing)."""
+    start, end = f"<!-- RESULTS:{name} -->", f"<!-- /RESULTS:{name} -->"
+    old = readme.read_text() if readme.exists() else f"{start}\n{end}\n"
+    if start not in old:
+        old += f"\n{start}\n{end}\n"
+    head, rest = old.split(start, 1)
+    tail = rest.split(end, 1)[1]
+    readme.write_text(f"{head}{start}\n{text}\n{end}{tail}")
+
+
+def mean_curve(curve: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, seed-mean return) of a results curve, leaving out log points at which no
+    episode of any seed ended (synchronised 1000-step episodes end only every few chunks)."""
+    curves = np.array([[np.nan if v is None else v for v in c] for c in curve["return_per_seed"]], float)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(curves, axis=0)
+    finite = np.isfinite(mean)
+    return np.asarray(curve["step"])[finite], mean[finite]
+
+
 def report(record: dict, readme: Path, plots_dir: Path) -> None:
     summary = record.get("summary", {})
     lines = [f"Device: {record.get('device')}; {PROTOCOL['steps']:,} steps per seed. Final return = mean "
@@ -201,14 +224,7 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
         for task, c in counts.items():
             ratio = c["o2v"] / c["dac"] if "o2v" in c and "dac" in c else None
             lines.append(f"| {task} | " + " | ".join(f"{c.get(a, 0):,}" for a in ALGOS) + f" | {fmt(ratio, 3)} |")
-    text = "\n".join(lines)
-    start, end = "<!-- RESULTS:mujoco_1m -->", "<!-- /RESULTS:mujoco_1m -->"
-    old = readme.read_text() if readme.exists() else f"{start}\n{end}\n"
-    if start not in old:
-        old += f"\n{start}\n{end}\n"
-    head, rest = old.split(start, 1)
-    tail = rest.split(end, 1)[1]
-    readme.write_text(f"{head}{start}\n{text}\n{end}{tail}")
+    write_section(readme, "mujoco_1m", "\n".join(lines))
     try:
         import matplotlib
 
@@ -227,12 +243,7 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
             r = record["pairs"].get(f"{task}/{algo}")
             if r is None:
                 continue
-            curves = np.array([[np.nan if v is None else v for v in c] for c in r["curve"]["return_per_seed"]])
-            with np.errstate(all="ignore"), warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                mean = np.nanmean(curves, axis=0)
-            finite = np.isfinite(mean)  # chunks in which no episode ended (synchronised 1000-step episodes)
-            ax.plot(np.asarray(r["curve"]["step"])[finite], mean[finite], label=algo)
+            ax.plot(*mean_curve(r["curve"]), label=algo)
         ax.set_title(task, fontsize=9)
         ax.tick_params(labelsize=7)
     axes.flat[0].legend(fontsize=7)

@@ -18,7 +18,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from experiments.mujoco_1m import final_returns, fmt, mean_se, train_fresh
+from experiments.mujoco_1m import final_returns, fmt, mean_curve, mean_se, train_fresh, write_section
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "transfer.json"
@@ -79,14 +79,41 @@ def summarize(pairs: dict) -> dict:
 
 
 def report(record: dict) -> str:
-    lines = [f"Device: {record.get('device')}. Return at the end of task 1 -> end of task 2 (mean over seeds); "
-             "authors' numbers beside.", "", "| pair | algo | here | authors |", "|---|---|---|---|"]
+    lines = [f"Device: {record.get('device')}. Return at the end of task 1 -> end of task 2 (mean over seeds, "
+             "task 2 +- s.e.); authors' numbers beside.", "", "| pair | algo | here | authors |", "|---|---|---|---|"]
     for pair, algos in record.get("summary", {}).items():
         for algo, s in algos.items():
             a = AUTHORS.get(pair, {}).get(algo.split("+")[0])
-            lines.append(f"| {pair} | {algo} | {fmt(s['task1'])} -> {fmt(s['task2'])} (n={s['n']}) | "
-                         f"{'' if a is None else f'{a[0]} -> {a[1]}'} |")
+            lines.append(f"| {pair} | {algo} | {fmt(s['task1'])} -> {fmt(s['task2'])} ± {fmt(s['task2_se'])} "
+                         f"(n={s['n']}) | {'' if a is None else f'{a[0]} -> {a[1]}'} |")
     return "\n".join(lines)
+
+
+def plot(record: dict, path: Path) -> None:
+    """One panel per pair: the seed-mean training return of each algo over both tasks, the
+    switch marked."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    pairs = [p for p in AUTHORS if any(r["pair"] == p for r in record["pairs"].values())]
+    if not pairs:
+        return
+    fig, axes = plt.subplots(1, len(pairs), figsize=(3.4 * len(pairs), 2.8), squeeze=False)
+    for ax, pair in zip(axes.flat, pairs):
+        for key, r in sorted(record["pairs"].items()):
+            if r["pair"] == pair:
+                ax.plot(*mean_curve(r["curve"]), label=key.split("/", 1)[1])
+                switch = r["steps_per_task"]
+        ax.axvline(switch, color="grey", lw=0.8, ls="--")
+        ax.set_title(f"{pair} (switch at {switch / 1e6:.2g}M)", fontsize=9)
+        ax.tick_params(labelsize=7)
+    axes.flat[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
 
 
 def main(argv=None) -> int:
@@ -137,7 +164,11 @@ def main(argv=None) -> int:
                 out.write_text(json.dumps(record, indent=1))
                 s1, s2 = mean_se(r["task1_return"]), mean_se(r["task2_return"])
                 print(f"{key}: task 1 {fmt(s1['mean'])} -> task 2 {fmt(s2['mean'])} ({r['wall_s']:.0f}s)", flush=True)
-    print(report(record))
+    text = report(record)
+    print(text)
+    if out.resolve() == RESULTS.resolve():  # a side run (another --out) leaves the committed README alone
+        write_section(HERE / "README.md", "transfer", text)
+        plot(record, out.parent / "transfer_curves.png")
     return 0
 
 

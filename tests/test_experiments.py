@@ -1,5 +1,6 @@
 """The reproduction script's statistics, against hand-computed values."""
 
+import numpy as np
 import pytest
 
 from experiments.mujoco_1m import final_returns, mean_se, steps_to_fraction
@@ -84,3 +85,37 @@ def test_brax_scale_report_table(tmp_path):
     text = readme.read_text()
     assert "| ant | 60 | 2000 ± 1000 (2) |  | 4000 (1) | 6 |  | 900,000 |" in text
     assert text.startswith("head\n") and text.endswith("tail\n") and "old" not in text
+
+
+def test_write_section_replaces_only_between_its_markers(tmp_path):
+    from experiments.mujoco_1m import write_section
+
+    readme = tmp_path / "README.md"
+    readme.write_text("intro\n<!-- RESULTS:a -->\nold\n<!-- /RESULTS:a -->\noutro\n")
+    write_section(readme, "a", "new table")
+    assert readme.read_text() == "intro\n<!-- RESULTS:a -->\nnew table\n<!-- /RESULTS:a -->\noutro\n"
+    write_section(readme, "b", "other")  # missing markers are appended
+    assert readme.read_text().endswith("outro\n\n<!-- RESULTS:b -->\nother\n<!-- /RESULTS:b -->\n")
+
+
+def test_mean_curve_skips_points_without_episodes():
+    from experiments.mujoco_1m import mean_curve
+
+    steps, mean = mean_curve({"step": [1, 2, 3], "return_per_seed": [[1.0, None, 3.0], [3.0, None, None]]})
+    np.testing.assert_array_equal(steps, [1, 3])
+    np.testing.assert_array_equal(mean, [2.0, 3.0])
+
+
+def test_transfer_summary_and_report_table():
+    from experiments.transfer import report, summarize
+
+    pairs = {"cartpole/o2v": {"pair": "cartpole", "algo": "o2v", "freeze_embeddings": False, "seeds": 2,
+                              "task1_return": [800.0, 900.0], "task2_return": [100.0, 300.0]},
+             "cartpole/o2v+frozen": {"pair": "cartpole", "algo": "o2v", "freeze_embeddings": True, "seeds": 1,
+                                     "task1_return": [850.0], "task2_return": [50.0]}}
+    summary = summarize(pairs)
+    assert summary["cartpole"]["o2v"]["task1"] == 850.0 and summary["cartpole"]["o2v"]["task2_se"] == 100.0
+    assert summary["cartpole"]["o2v+frozen"]["n"] == 1
+    table = report({"device": "cpu", "summary": summary})
+    assert "| cartpole | o2v | 850.0 -> 200.0 ± 100.0 (n=2) | 857.9 -> 966.2 |" in table
+    assert "| cartpole | o2v+frozen | 850.0 -> 50.0 ± — (n=1) |" in table
