@@ -62,12 +62,13 @@ def test_recomputed_targets_are_brax_compute_gae_at_the_given_params(ppo_segment
     for params in (state.params, other):
         mb = recompute(params, batch, hp)
         value = lambda o: trainer.agent.network.apply(params, o)[1]
+        values = value(batch.obs).T  # [h, S], time-major as Brax's unrolls
         vs, _ = compute_gae(truncation=jnp.zeros((4, 8)), termination=batch.termination.T,
-                            rewards=batch.reward.T, values=value(batch.obs).T,
+                            rewards=batch.reward.T, values=values,
                             bootstrap_value=value(batch.next_obs[:, -1]), lambda_=float(hp.gae_lambda),
                             discount=float(hp.discount))
         np.testing.assert_allclose(mb.targets["action_ret"].reshape(8, 4), vs.T, rtol=1e-5, atol=1e-5)
-        adv = (vs - value(batch.obs).T).T.reshape(-1)
+        adv = (vs - values).T.reshape(-1)
         np.testing.assert_allclose(mb.targets["action_adv"], (adv - adv.mean()) / (adv.std() + 1e-8),
                                    rtol=1e-4, atol=1e-4)
     moved = recompute(other, batch, hp).targets["action_ret"] - recompute(state.params, batch, hp).targets["action_ret"]
@@ -118,7 +119,7 @@ def test_o2v_recomputes_its_option_values():
     trainer = make_train(config)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     _, traj, _ = jax.jit(trainer.rollout)(state, jax.random.PRNGKey(1))
-    obs = trainer.normalize(state.obs_stats, traj.obs).reshape(-1, 4)
+    obs = trainer.normalize(state.obs_stats, traj.obs).reshape(-1, traj.obs.shape[-1])
     extras = jax.tree.map(lambda x: x.reshape(-1), traj.extras)
     again = trainer.agent.value_extras(state.params, obs, extras)
     for name in ("vbar", "q_option"):
