@@ -220,8 +220,10 @@ def run_sweeps(args, sizes, out_dir: Path) -> list[dict]:
             for k in sizes["options"]:
                 add(measure_ours(algo, env, base, k, 1, sizes))
     if "seeds" in args.sweep:
+        # seed_envs: envs per seed; at 4096 one seed already fills a GPU, so the >= 10x target
+        # for 16 seeds is about small per-seed batches (the paper protocol runs 256).
         for s in sizes["seeds"]:
-            add(measure_ours("o2v", env, base, 4, s, sizes))
+            add(measure_ours("o2v", env, sizes.get("seed_envs", base), 4, s, sizes))
     return rows
 
 
@@ -289,13 +291,16 @@ def main(argv=None) -> int:
     p.add_argument("--no-brax", action="store_true", help="skip Brax's PPO")
     p.add_argument("--options", type=int, nargs="+", default=None, help="K values of the options sweep")
     p.add_argument("--envs", type=int, nargs="+", default=None, help="num_envs values of the envs sweep")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="seed counts of the seeds sweep")
+    p.add_argument("--seed-envs", type=int, default=None, help="envs per seed in the seeds sweep (default: the base)")
     p.add_argument("--plot", action="store_true", help="also draw the PNG (needs matplotlib)")
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
     from o2v_jax.envs import ENV_NAMES
 
-    if any(k < 1 for k in args.options or ()) or any(n < 1 for n in args.envs or ()):
-        print("error: --options and --envs take positive integers", file=sys.stderr)
+    counts = [*(args.options or ()), *(args.envs or ()), *(args.seeds or ()), *([args.seed_envs] if args.seed_envs is not None else [])]
+    if any(k < 1 for k in counts):
+        print("error: --options, --envs, --seeds and --seed-envs take positive integers", file=sys.stderr)
         return 2
     if args.env not in ENV_NAMES:
         print(f"error: unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}", file=sys.stderr)
@@ -307,6 +312,10 @@ def main(argv=None) -> int:
         sizes["options"] = tuple(args.options)
     if args.envs:
         sizes["envs"] = tuple(args.envs)
+    if args.seeds:
+        sizes["seeds"] = tuple(args.seeds)
+    if args.seed_envs:
+        sizes["seed_envs"] = args.seed_envs
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = run_sweeps(args, sizes, out)

@@ -100,6 +100,8 @@ def test_throughput_rejects_bad_sizes_and_envs_before_compiling(capsys):
 
     assert throughput.main(["--sweep", "options", "--options", "4", "0"]) == 2
     assert "positive integers" in capsys.readouterr().err
+    assert throughput.main(["--sweep", "seeds", "--seed-envs", "0"]) == 2
+    assert "positive integers" in capsys.readouterr().err
     assert throughput.main(["--env", "no_such_env"]) == 2
     assert "unknown env" in capsys.readouterr().err
 
