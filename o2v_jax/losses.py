@@ -40,9 +40,22 @@ def gaussian_entropy(std: jax.Array) -> jax.Array:
     return jnp.sum(jnp.log(std) + 0.5 * (1.0 + math.log(2 * math.pi)), axis=-1)
 
 
+def select(values: jax.Array, index: jax.Array, axis: int = -1) -> jax.Array:
+    """values[..., index, ...] along `axis` (values [..., K, ...], index [...]) as a one-hot
+    product summed over K.
+
+    The same values as take_along_axis for finite inputs, but its gradient is an elementwise
+    product that fuses into its neighbours, where take_along_axis's is a scatter-add: a kernel of
+    its own per use on a GPU (four of them per O2V minibatch step).
+    """
+    axis = axis % values.ndim
+    one_hot = jax.nn.one_hot(index, values.shape[axis], dtype=values.dtype)
+    one_hot = one_hot.reshape(one_hot.shape + (1,) * (values.ndim - axis - 1))
+    return jnp.sum(values * one_hot, axis=axis)
+
+
 def categorical_log_prob(logits: jax.Array, index: jax.Array) -> jax.Array:
-    logp = jax.nn.log_softmax(logits, axis=-1)
-    return jnp.take_along_axis(logp, index[..., None], axis=-1)[..., 0]
+    return select(jax.nn.log_softmax(logits, axis=-1), index)
 
 
 def categorical_entropy(logits: jax.Array) -> jax.Array:

@@ -32,3 +32,21 @@ def test_categorical_helpers():
     logits = jnp.log(jnp.array([[0.2, 0.3, 0.5]]))
     np.testing.assert_allclose(losses.categorical_log_prob(logits, jnp.array([2])), [math.log(0.5)], rtol=1e-6)
     np.testing.assert_allclose(losses.categorical_entropy(logits), [-sum(p * math.log(p) for p in (0.2, 0.3, 0.5))], rtol=1e-6)
+
+
+def test_select_matches_indexing_and_its_gradient_without_a_scatter():
+    import jax
+
+    rng = np.random.default_rng(0)
+    values = jnp.asarray(rng.normal(size=(5, 4, 3)), jnp.float32)  # [B, K, A]
+    index = jnp.array([0, 3, 1, 3, 2])
+    rows = np.arange(5)
+    np.testing.assert_array_equal(losses.select(values, index, axis=1), np.asarray(values)[rows, np.asarray(index)])
+    np.testing.assert_array_equal(losses.select(values[:, :, 0], index), np.asarray(values)[rows, np.asarray(index), 0])
+    # Gradient: 1 at the chosen entry of each row, 0 elsewhere, as indexing's.
+    grad = jax.grad(lambda v: losses.select(v, index, axis=1).sum())(values)
+    expected = np.zeros(values.shape, np.float32)
+    expected[rows, np.asarray(index)] = 1.0
+    np.testing.assert_array_equal(grad, expected)
+    hlo = jax.jit(jax.grad(lambda v: losses.select(v, index, axis=1).sum())).lower(values).as_text()
+    assert "scatter" not in hlo

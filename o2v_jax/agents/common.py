@@ -153,4 +153,4 @@ def call_and_return(beta_prev, master_logits, carry: OptionCarry, key, determini
 
 def take(values, index):
     """values [..., K], index [...] -> values[..., index]."""
-    return jnp.take_along_axis(values, index[..., None], axis=-1)[..., 0]
+    return losses.select(values, index)

@@ -68,7 +68,7 @@ class OptionCriticAgent(PreviousOptionCarry):
 
     def chosen_actor(self, actors, option):
         """The raw head output [B, 2A] of each row's option from actors [B, K, 2A]."""
-        return jnp.take_along_axis(actors, option[:, None, None], axis=1)[:, 0]
+        return losses.select(actors, option, axis=1)
 
 
 @dataclass(frozen=True)

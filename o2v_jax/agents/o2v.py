@@ -184,7 +184,7 @@ class O2VAgent(PreviousOptionCarry):
             "option_logp": losses.categorical_log_prob(logits, option),
             "action_logp": losses.gaussian_log_prob(action, mean, std),
             "vbar": option_value(logits, q),
-            "q_option": jnp.take_along_axis(q, option[:, None], axis=-1)[:, 0],
+            "q_option": losses.select(q, option),
         }
         return action, extras
 
@@ -201,7 +201,7 @@ class O2VAgent(PreviousOptionCarry):
         logits = net.apply(params, obs, extras["prev_option"], extras["is_first"], method=net.option_logits)
         q = net.apply(params, obs, method=net.q_values)
         return {"vbar": option_value(logits, q),
-                "q_option": jnp.take_along_axis(q, extras["option"][:, None], axis=-1)[:, 0]}
+                "q_option": losses.select(q, extras["option"])}
 
     def targets(self, rewards, terminations, episode_ends, extras, bootstrap, hparams: HParams, normalize: bool):
         return two_mdp_targets(rewards, terminations, episode_ends, extras, bootstrap, hparams, normalize,
@@ -230,7 +230,7 @@ class O2VAgent(PreviousOptionCarry):
         action_logp = losses.gaussian_log_prob(batch.action, mean, std)
         action_pg, action_stats = losses.ppo_clip_objective(action_logp, ex["action_logp"], tg["action_adv"], hparams.clip_eps)
         action_entropy = losses.gaussian_entropy(std).mean()
-        q_option = jnp.take_along_axis(q, ex["option"][:, None], axis=-1)[:, 0]
+        q_option = losses.select(q, ex["option"])
         action_value_loss = 0.5 * jnp.mean(jnp.square(q_option - tg["action_ret"]))
 
         terms = {
