@@ -57,6 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="recompute GAE targets with the current parameters at every minibatch step over "
                         "--gae-horizon segments, as Brax PPO does (default: on for --preset brax, else off)")
     p.add_argument("--no-progress", action="store_true", help="plain log lines instead of a progress bar")
+    p.add_argument("--compile-cache", default=None, metavar="DIR",
+                   help="persistent XLA compilation cache, so a rerun or a resume of the same configuration "
+                        "loads its programs instead of compiling them (default: $JAX_COMPILATION_CACHE_DIR, "
+                        f"else {DEFAULT_COMPILE_CACHE}; 'off' disables it)")
     g = p.add_argument_group("checkpoints and logging")
     g.add_argument("--resume", metavar="RUN_DIR", default=None,
                    help="continue RUN_DIR from its latest checkpoint (only --total-steps may change)")
@@ -80,6 +84,17 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--num-processes", type=int, default=None, help="multi-host: processes (or JAX_NUM_PROCESSES)")
     d.add_argument("--process-id", type=int, default=None, help="multi-host: this process (or JAX_PROCESS_ID)")
     return p
+
+
+DEFAULT_COMPILE_CACHE = "~/.cache/o2v_jax/xla"
+
+
+def compile_cache_dir(flag: str | None, environ=os.environ) -> str | None:
+    """Where compiled programs persist: the flag, else JAX's own variable, else our default;
+    None for 'off'."""
+    if flag is not None:
+        return None if flag == "off" else os.path.expanduser(flag)
+    return environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.expanduser(DEFAULT_COMPILE_CACHE)
 
 
 def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
@@ -195,6 +210,13 @@ def resume_config_from_args(args: argparse.Namespace) -> TrainConfig:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     import jax
+
+    cache = compile_cache_dir(args.compile_cache)
+    if cache is None:
+        jax.config.update("jax_enable_compilation_cache", False)
+    else:
+        # A chunk takes 30-40 s to compile on a GPU (ant); reruns and resumes load it in seconds.
+        jax.config.update("jax_compilation_cache_dir", cache)
 
     from o2v_jax import sharding
     from o2v_jax.run import NonFiniteError, RunInterrupted, RunOptions, check_options, train

@@ -17,8 +17,9 @@ def test_cli_tiny_run_writes_its_files(tmp_path):
     out = tmp_path / "run"
     proc = run_cli("--env", "point_goals", "--total-steps", "1024", "--num-envs", "8", "--unroll-length", "16",
                    "--num-minibatches", "2", "--iterations-per-chunk", "2", "--num-seeds", "2",
-                   "--out", str(out), "--no-progress")
+                   "--out", str(out), "--no-progress", "--compile-cache", str(tmp_path / "xla"))
     assert proc.returncode == 0, proc.stderr
+    assert any((tmp_path / "xla").iterdir()), "the run's programs are in its compilation cache"
     assert "env=point_goals" in proc.stdout and "num_envs=8" in proc.stdout
     config = json.loads((out / "config.json").read_text())
     assert config["env"] == "point_goals" and config["num_envs"] == 8 and config["num_seeds"] == 2
@@ -59,6 +60,15 @@ def test_bad_input_from_the_real_command_exits_2_with_one_line_and_no_traceback(
     assert "Traceback" not in proc.stderr
     assert "unknown env 'antt'; valid: ant," in proc.stderr
     assert proc.stderr.strip().count("\n") == 0
+
+
+def test_compile_cache_location():
+    from o2v_jax.train import DEFAULT_COMPILE_CACHE, compile_cache_dir
+
+    assert compile_cache_dir("off", {"JAX_COMPILATION_CACHE_DIR": "/x"}) is None
+    assert compile_cache_dir("/given", {"JAX_COMPILATION_CACHE_DIR": "/x"}) == "/given"
+    assert compile_cache_dir(None, {"JAX_COMPILATION_CACHE_DIR": "/x"}) == "/x"
+    assert compile_cache_dir(None, {}) == __import__("os").path.expanduser(DEFAULT_COMPILE_CACHE)
 
 
 def test_defaults_follow_the_device():
