@@ -30,6 +30,9 @@ CPU_SIZES = {"base_envs": 128, "envs": (32, 128, 512), "options": (2, 4, 16, 64)
              "chunks": 4, "chunk_iterations": 2, "eval_envs": 4}
 
 
+BASE_ROWS = ("zero", "ppo", "o2v", "dac", "braxnet")
+
+
 def device_info():
     import jax
 
@@ -203,13 +206,16 @@ def run_sweeps(args, sizes, out_dir: Path) -> list[dict]:
 
     steps = 8 * sizes["chunk_iterations"] * 5
     if "base" in args.sweep:
-        add(measure_env(env, base, steps, random_actions=False))
+        if "zero" in args.algos:
+            add(measure_env(env, base, steps, random_actions=False))
         add(measure_env(env, base, steps, random_actions=True))
         if not args.no_brax:
             add(measure_brax(env, base, sizes))
         for algo in ("ppo", "o2v", "dac"):
-            add(measure_ours(algo, env, base, 4, 1, sizes, breakdown=True))
-        add(measure_ours("ppo", env, base, 4, 1, sizes, breakdown=True, brax_networks=True))
+            if algo in args.algos:
+                add(measure_ours(algo, env, base, 4, 1, sizes, breakdown=True))
+        if "braxnet" in args.algos:
+            add(measure_ours("ppo", env, base, 4, 1, sizes, breakdown=True, brax_networks=True))
     if "envs" in args.sweep:
         for n in sizes["envs"]:
             add(measure_env(env, n, steps, random_actions=True))
@@ -289,6 +295,9 @@ def main(argv=None) -> int:
     p.add_argument("--sweep", nargs="+", choices=("base", "envs", "options", "seeds"), default=["base"])
     p.add_argument("--cpu-sizes", action="store_true", help="small sizes a CPU measures in minutes")
     p.add_argument("--no-brax", action="store_true", help="skip Brax's PPO")
+    p.add_argument("--algos", nargs="+", choices=BASE_ROWS, default=list(BASE_ROWS),
+                   help="rows of the base sweep besides raw stepping with random actions and Brax PPO "
+                        "(zero: raw stepping with zero actions; braxnet: our ppo with --preset brax)")
     p.add_argument("--options", type=int, nargs="+", default=None, help="K values of the options sweep")
     p.add_argument("--envs", type=int, nargs="+", default=None, help="num_envs values of the envs sweep")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="seed counts of the seeds sweep")
