@@ -307,8 +307,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     from o2v_jax.envs import ENV_NAMES
 
-    counts = [*(args.options or ()), *(args.envs or ()), *(args.seeds or ()), *([args.seed_envs] if args.seed_envs is not None else [])]
-    if any(k < 1 for k in counts):
+    counts = [*(args.options or ()), *(args.envs or ()), *(args.seeds or ())]
+    if any(k < 1 for k in counts) or (args.seed_envs is not None and args.seed_envs < 1):
         print("error: --options, --envs, --seeds and --seed-envs take positive integers", file=sys.stderr)
         return 2
     if args.env not in ENV_NAMES:
