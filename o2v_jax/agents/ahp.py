@@ -12,7 +12,7 @@ import jax.numpy as jnp
 
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
-from o2v_jax.agents.common import GaussianHead, OptionCarry, call_and_return, take, two_mdp_targets
+from o2v_jax.agents.common import GaussianHead, OptionCarry, call_and_return, two_mdp_targets
 from o2v_jax.agents.dac import OptionCriticAgent, OptionCriticNetwork, option_network
 from o2v_jax.agents.ppoc import arrival_value
 
@@ -44,7 +44,7 @@ class AHPAgent(OptionCriticAgent):
     def act(self, params, obs, carry: OptionCarry, key, deterministic: bool = False):
         k_option, k_action = jax.random.split(key)
         actors, beta, master_logits, q = self.network.apply(params, obs)
-        beta_prev = take(beta, carry.prev_option)
+        beta_prev = losses.select(beta, carry.prev_option)
         terminate, option = call_and_return(beta_prev, master_logits, carry, k_option, deterministic)
         raw = self.chosen_actor(actors, option)
         x, action, action_logp = self.head.sample(raw, k_action, deterministic)
@@ -53,7 +53,7 @@ class AHPAgent(OptionCriticAgent):
                   "joint_logp": joint_log_prob(beta_prev, master_logits, action_logp, option, terminate,
                                                carry.is_first),
                   "v_aug": augmented_value(beta, q, jax.nn.softmax(master_logits), carry.prev_option, carry.is_first),
-                  "q_option": take(q, option)}
+                  "q_option": losses.select(q, option)}
         return action, extras
 
     def bootstrap_values(self, params, next_obs, extras):
@@ -70,7 +70,7 @@ class AHPAgent(OptionCriticAgent):
         actors, beta, master_logits, q = self.network.apply(params, batch.obs)
         raw = self.chosen_actor(actors, ex["option"])
         action_logp = self.head.log_prob(raw, ex["raw_action"])
-        beta_prev = take(beta, ex["prev_option"])
+        beta_prev = losses.select(beta, ex["prev_option"])
         logp = joint_log_prob(beta_prev, master_logits, action_logp, ex["option"], ex["terminate"], ex["is_first"])
         pg, stats = losses.ppo_clip_objective(logp, ex["joint_logp"], tg["option_adv"], hparams.clip_eps)
         option_entropy = losses.categorical_entropy(master_logits).mean()
@@ -78,7 +78,7 @@ class AHPAgent(OptionCriticAgent):
         master_probs = jax.lax.stop_gradient(jax.nn.softmax(master_logits))
         v_aug = augmented_value(jax.lax.stop_gradient(beta), q, master_probs, ex["prev_option"], ex["is_first"])
         value_loss = 0.5 * jnp.mean(jnp.square(v_aug - tg["option_ret"]))
-        q_loss = 0.5 * jnp.mean(jnp.square(take(q, ex["option"]) - tg["action_ret"]))
+        q_loss = 0.5 * jnp.mean(jnp.square(losses.select(q, ex["option"]) - tg["action_ret"]))
         loss = (pg - hparams.option_entropy_coef * option_entropy - hparams.action_entropy_coef * action_entropy
                 + hparams.value_coef * (value_loss + q_loss))
         metrics = {"joint_pg_loss": pg, "joint_approx_kl": stats["approx_kl"], "joint_clip_frac": stats["clip_frac"],

@@ -149,8 +149,3 @@ def call_and_return(beta_prev, master_logits, carry: OptionCarry, key, determini
     terminate = terminate | carry.is_first
     option = jnp.where(terminate, chosen, carry.prev_option).astype(jnp.int32)
     return terminate.astype(jnp.float32), option
-
-
-def take(values, index):
-    """values [..., K], index [...] -> values[..., index]."""
-    return losses.select(values, index)

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
-from o2v_jax.agents.common import (MLP, GaussianHead, OptionCarry, PreviousOptionCarry, option_mlps, take,
+from o2v_jax.agents.common import (MLP, GaussianHead, OptionCarry, PreviousOptionCarry, option_mlps,
                                    two_mdp_targets)
 
 TINY = 1e-8  # keeps log pi_H finite where a probability is exactly 0
@@ -80,7 +80,8 @@ class DACAgent(OptionCriticAgent):
 
     def _high(self, params, obs, prev_option, is_first):
         actors, beta, master_logits, q = self.network.apply(params, obs)
-        probs = high_policy_probs(take(beta, prev_option), jax.nn.softmax(master_logits), prev_option, is_first)
+        beta_prev = losses.select(beta, prev_option)
+        probs = high_policy_probs(beta_prev, jax.nn.softmax(master_logits), prev_option, is_first)
         return actors, probs, q
 
     def act(self, params, obs, carry: OptionCarry, key, deterministic: bool = False):
@@ -92,8 +93,8 @@ class DACAgent(OptionCriticAgent):
         raw = self.chosen_actor(actors, option)
         x, action, action_logp = self.head.sample(raw, k_action, deterministic)
         extras = {"option": option, "prev_option": carry.prev_option, "is_first": carry.is_first,
-                  "raw_action": x, "option_logp": take(log_probs, option), "action_logp": action_logp,
-                  "v_high": jnp.sum(probs * q, -1), "q_option": take(q, option)}
+                  "raw_action": x, "option_logp": losses.select(log_probs, option), "action_logp": action_logp,
+                  "v_high": jnp.sum(probs * q, -1), "q_option": losses.select(q, option)}
         return action, extras
 
     def bootstrap_values(self, params, next_obs, extras):
@@ -108,7 +109,7 @@ class DACAgent(OptionCriticAgent):
     def loss_terms(self, params, batch: Minibatch, hparams, key):
         ex, tg = batch.extras, batch.targets
         actors, probs, q = self._high(params, batch.obs, ex["prev_option"], ex["is_first"])
-        option_logp = take(jnp.log(probs + TINY), ex["option"])
+        option_logp = losses.select(jnp.log(probs + TINY), ex["option"])
         option_pg, option_stats = losses.ppo_clip_objective(option_logp, ex["option_logp"], tg["option_adv"],
                                                             hparams.clip_eps)
         option_entropy = -jnp.sum(probs * jnp.log(probs + TINY), -1).mean()
@@ -120,7 +121,7 @@ class DACAgent(OptionCriticAgent):
         action_pg, action_stats = losses.ppo_clip_objective(action_logp, ex["action_logp"], tg["action_adv"],
                                                             hparams.clip_eps)
         action_entropy = self.head.entropy(raw, key).mean()
-        action_value_loss = 0.5 * jnp.mean(jnp.square(take(q, ex["option"]) - tg["action_ret"]))
+        action_value_loss = 0.5 * jnp.mean(jnp.square(losses.select(q, ex["option"]) - tg["action_ret"]))
         terms = {
             "option": option_pg - hparams.option_entropy_coef * option_entropy + hparams.value_coef * option_value_loss,
             "action": action_pg - hparams.action_entropy_coef * action_entropy + hparams.value_coef * action_value_loss,

@@ -17,14 +17,14 @@ import jax.numpy as jnp
 from o2v_jax import gae as gae_lib
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
-from o2v_jax.agents.common import GaussianHead, OptionCarry, call_and_return, take
+from o2v_jax.agents.common import GaussianHead, OptionCarry, call_and_return
 from o2v_jax.agents.dac import OptionCriticAgent, OptionCriticNetwork, option_network
 
 
 def arrival_value(beta: jax.Array, q: jax.Array, master_probs: jax.Array, option: jax.Array) -> jax.Array:
     """U(s, o) = (1 - beta_o(s)) Q(s, o) + beta_o(s) V(s); all [B, K] but option [B] -> [B]."""
-    b = take(beta, option)
-    return (1.0 - b) * take(q, option) + b * jnp.sum(master_probs * q, -1)
+    b = losses.select(beta, option)
+    return (1.0 - b) * losses.select(q, option) + b * jnp.sum(master_probs * q, -1)
 
 
 @dataclass(frozen=True)
@@ -37,7 +37,7 @@ class PPOCAgent(OptionCriticAgent):
     def act(self, params, obs, carry: OptionCarry, key, deterministic: bool = False):
         k_option, k_action = jax.random.split(key)
         actors, beta, master_logits, q = self.network.apply(params, obs)
-        terminate, option = call_and_return(take(beta, carry.prev_option), master_logits, carry, k_option,
+        terminate, option = call_and_return(losses.select(beta, carry.prev_option), master_logits, carry, k_option,
                                             deterministic)
         raw = self.chosen_actor(actors, option)
         x, action, action_logp = self.head.sample(raw, k_action, deterministic)
@@ -45,7 +45,7 @@ class PPOCAgent(OptionCriticAgent):
         extras = {"option": option, "prev_option": carry.prev_option, "is_first": carry.is_first,
                   "terminate": terminate, "raw_action": x, "action_logp": action_logp,
                   "master_logp": losses.categorical_log_prob(master_logits, option),
-                  "q_option": take(q, option), "v": jnp.sum(master_probs * q, -1)}
+                  "q_option": losses.select(q, option), "v": jnp.sum(master_probs * q, -1)}
         return action, extras
 
     def bootstrap_values(self, params, next_obs, extras):
@@ -69,8 +69,8 @@ class PPOCAgent(OptionCriticAgent):
         option_entropy = losses.categorical_entropy(master_logits).mean()
         # Termination gradient: terminate less where the previous option is better than average.
         q_sg, v_sg = jax.lax.stop_gradient(q), jax.lax.stop_gradient(jnp.sum(master_probs * q, -1))
-        term_adv = take(q_sg, ex["prev_option"]) - v_sg + hparams.termination_reg
-        beta_prev = take(beta, ex["prev_option"])
+        term_adv = losses.select(q_sg, ex["prev_option"]) - v_sg + hparams.termination_reg
+        beta_prev = losses.select(beta, ex["prev_option"])
         not_first = 1.0 - ex["is_first"].astype(jnp.float32)
         termination_loss = jnp.sum(beta_prev * term_adv * not_first) / jnp.maximum(jnp.sum(not_first), 1.0)
 
@@ -79,7 +79,7 @@ class PPOCAgent(OptionCriticAgent):
         action_pg, action_stats = losses.ppo_clip_objective(action_logp, ex["action_logp"], tg["action_adv"],
                                                             hparams.clip_eps)
         action_entropy = self.head.entropy(raw, key).mean()
-        value_loss = 0.5 * jnp.mean(jnp.square(take(q, ex["option"]) - tg["action_ret"]))
+        value_loss = 0.5 * jnp.mean(jnp.square(losses.select(q, ex["option"]) - tg["action_ret"]))
         terms = {
             "option": master_pg - hparams.option_entropy_coef * option_entropy + termination_loss,
             "action": action_pg - hparams.action_entropy_coef * action_entropy + hparams.value_coef * value_loss,
