@@ -180,18 +180,19 @@ def summarize(results: dict, device: str, steps: int) -> dict:
 
 
 def write_report(record: dict, out: Path) -> None:
-    at30, at60 = (f"{min(m, record['steps']) / 1e6:g}M" for m in (30e6, 60e6))
+    marks = sorted({min(m, record["steps"]) for m in (30e6, 60e6)})  # one column when the run is shorter than 30M
     lines = [f"# Brax PPO parity: {record['env']}, {record['steps']:,} steps, {record['device']}", "",
-             f"| trainer | seed | return @{at30} | return @{at60} | final return | steady SPS |", "|---|---|---|---|---|---|"]
+             "| trainer | seed | " + " | ".join(f"return @{m / 1e6:g}M" for m in marks) + " | final return | steady SPS |",
+             "|---|---|" + "---|" * len(marks) + "---|---|"]
     for who in ("ours", "brax"):
         for seed, r in record["results"][who].items():
             c = r["curve"]
-            lines.append(f"| {who} | {seed} | {return_at(c, min(30e6, record['steps'])):.1f} | "
-                         f"{return_at(c, min(60e6, record['steps'])):.1f} | {c[-1]['eval_return']:.1f} | "
-                         f"{r['sps_steady']:,.0f} |")
-    s = record["summary"]
-    lines += ["", f"ours / Brax (medians over seeds): return at {at30} {s['return_ratio_30M']:.3f}, at {at60} "
-                  f"{s['return_ratio_60M']:.3f}, steady SPS {s['sps_ratio']:.3f}"]
+            at = " | ".join(f"{return_at(c, m):.1f}" for m in marks)
+            lines.append(f"| {who} | {seed} | {at} | {c[-1]['eval_return']:.1f} | {r['sps_steady']:,.0f} |")
+    s, (at30, at60) = record["summary"], (f"{min(m, record['steps']) / 1e6:g}M" for m in (30e6, 60e6))
+    ratios = (f"return at {at30} {s['return_ratio_30M']:.3f}, at {at60} {s['return_ratio_60M']:.3f}" if len(marks) == 2
+              else f"return at {at30} {s['return_ratio_30M']:.3f}")
+    lines += ["", f"ours / Brax (medians over seeds): {ratios}, steady SPS {s['sps_ratio']:.3f}"]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     try:
         import matplotlib

@@ -51,6 +51,23 @@ def test_parity_file_continues_only_with_the_same_settings(tmp_path):
     assert record["summary"]["sps_ratio"] == 2.0 and out.with_suffix(".md").exists()
 
 
+def test_parity_report_has_one_return_column_per_distinct_step(tmp_path):
+    from benchmarks.brax_parity import save
+
+    curve = lambda end: {"curve": [{"step": 0, "eval_return": 0.0}, {"step": end, "eval_return": 600.0}],
+                         "sps_steady": 10.0}
+    for steps, header in ((100, "| return @0.0001M | final"), (60_000_000, "| return @30M | return @60M | final")):
+        out = tmp_path / f"parity_{steps}.json"
+        record = {"env": "ant", "steps": steps, "device": "H100", "brax_settings": {},
+                  "results": {"ours": {"seed_0": curve(steps)}, "brax": {"seed_0": curve(steps)}}}
+        save(record, out)
+        table = out.with_suffix(".md").read_text().splitlines()
+        assert header in table[2]
+        assert table[3].count("---") == table[2].count("|") - 1  # separator matches the columns
+        row = table[4].split(" | ")
+        assert row[2:-2] == (["600.0"] if steps == 100 else ["300.0", "600.0"])  # interpolated at 30M
+
+
 def test_parity_reruns_ours_when_our_config_changed_and_keeps_brax(tmp_path):
     from benchmarks.brax_parity import load_earlier, save
 
