@@ -3,6 +3,7 @@ task 1, then 1M on task 2 with everything carried over; O2V vs PPO vs DAC, seeds
 
     python -m experiments.transfer                                   # all pairs, o2v ppo dac, 10 seeds (GPU)
     python -m experiments.transfer --pairs cheetah --algos o2v --freeze-embeddings
+    python -m experiments.transfer --pairs reacher --max-action-std 1   # action std <= 1
     python -m experiments.transfer --report
 
 Each (pair, algo) is one `o2v_jax.run.train` call with `transfer_env` set (the paper protocol of
@@ -42,15 +43,22 @@ def transfer_config(pair: str, algo: str, args):
     config = presets.paper(first, algo, args.num_envs)
     return replace(config, transfer_env=second, total_steps=2 * args.steps_per_task, transfer_at=args.steps_per_task,
                    num_seeds=args.seeds, freeze_embeddings_on_transfer=args.freeze_embeddings,
+                   max_action_std=args.max_action_std,
                    # DM Control rewards are in [0, 1] per step, 1000-step episodes without termination.
                    episode_length=1000)
+
+
+def variant(freeze_embeddings: bool, max_action_std: float) -> str:
+    """The suffix naming a run's deviations from the protocol: '+frozen', '+std1', ..."""
+    return ("+frozen" if freeze_embeddings else "") + (f"+std{max_action_std:g}" if max_action_std > 0 else "")
 
 
 def run_pair(pair: str, algo: str, args) -> dict:
     import jax
 
     config = transfer_config(pair, algo, args)
-    out = Path(args.runs_dir) / f"{pair}-{algo}{'-frozen' if args.freeze_embeddings else ''}"
+    tag = variant(args.freeze_embeddings, args.max_action_std)
+    out = Path(args.runs_dir) / f"{pair}-{algo}{tag.replace('+', '-')}"
     t0 = time.perf_counter()
     summary, records = train_fresh(config, out)
     switch = summary["transfer"]["switch_step"]
@@ -58,7 +66,8 @@ def run_pair(pair: str, algo: str, args) -> dict:
     task2 = [dict(r, step=r["step"] - switch) for r in records if r["step"] > switch]
     return {
         "pair": pair, "algo": algo, "task1_env": config.env, "task2_env": config.transfer_env,
-        "freeze_embeddings": args.freeze_embeddings, "seeds": args.seeds, "steps_per_task": switch,
+        "freeze_embeddings": args.freeze_embeddings, "max_action_std": args.max_action_std,
+        "seeds": args.seeds, "steps_per_task": switch,
         "device": jax.devices()[0].device_kind,
         "task1_return": final_returns(task1, switch, WINDOW),
         "task2_return": final_returns(task2, config.steps_total - switch, WINDOW),
@@ -71,7 +80,7 @@ def run_pair(pair: str, algo: str, args) -> dict:
 def summarize(pairs: dict) -> dict:
     out = {}
     for r in pairs.values():
-        key = r["algo"] + ("+frozen" if r["freeze_embeddings"] else "")
+        key = r["algo"] + variant(r["freeze_embeddings"], r.get("max_action_std", 0.0))
         out.setdefault(r["pair"], {})[key] = {"task1": mean_se(r["task1_return"])["mean"],
                                               "task2": mean_se(r["task2_return"])["mean"],
                                               "task2_se": mean_se(r["task2_return"])["se"], "n": r["seeds"]}
@@ -126,6 +135,8 @@ def main(argv=None) -> int:
     p.add_argument("--steps-per-task", type=int, default=1_000_000)
     p.add_argument("--num-envs", type=int, default=256)
     p.add_argument("--freeze-embeddings", action="store_true")
+    p.add_argument("--max-action-std", type=float, default=0.0,
+                   help="cap on the policy's action std (0: none, the protocol)")
     p.add_argument("--out", default=str(RESULTS))
     p.add_argument("--runs-dir", default="runs/transfer")
     p.add_argument("--report", action="store_true", help="only print the table from the JSON")
@@ -151,7 +162,7 @@ def main(argv=None) -> int:
         device = jax.devices()[0].device_kind
         for pair in args.pairs:
             for algo in args.algos:
-                key = f"{pair}/{algo}{'+frozen' if args.freeze_embeddings else ''}"
+                key = f"{pair}/{algo}{variant(args.freeze_embeddings, args.max_action_std)}"
                 old = record["pairs"].get(key)
                 if old and old["device"] == device and old["seeds"] == args.seeds:
                     print(f"{key}: already in {out}, skipped", flush=True)

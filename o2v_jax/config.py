@@ -79,7 +79,7 @@ class TrainConfig:
     dropout: float = 0.0
     """Dropout in the encoder during updates (authors: 0.2; here 0 keeps PPO's ratio on-policy)."""
     max_action_std: float = 0.0
-    """O2V decoder: upper bound on the action std (0: none, the authors' softplus head)."""
+    """Upper bound on the policy's action std, every algorithm (0: none, the authors' softplus heads)."""
     detach_embeddings: bool = True
     """Stop gradients from the decoder and critic into the embeddings (the authors' choice)."""
     update_mode: str = "joint"
@@ -215,8 +215,6 @@ def validate(config: TrainConfig) -> None:
         raise ConfigError(f"unknown update_mode {config.update_mode!r}; valid: {', '.join(UPDATE_MODES)}")
     if config.max_action_std < 0:
         raise ConfigError(f"max_action_std must be >= 0 (0: unbounded), got {config.max_action_std}")
-    if config.max_action_std > 0 and config.algo != "o2v":
-        raise ConfigError("max_action_std caps O2V's decoder std; the baselines' heads do not read it")
     if not 0.0 <= config.dropout < 1.0:
         raise ConfigError(f"dropout must be in [0, 1), got {config.dropout}")
     if config.transfer_env:

@@ -86,6 +86,22 @@ def test_tanh_gaussian_density_integrates_to_one_over_actions():
     assert float(samples.mean()) == pytest.approx(numeric, abs=0.02)
 
 
+def test_gaussian_head_std_cap_bounds_std_and_log_prob_uses_the_bound():
+    raw = jnp.array([[0.1, -3.0, 0.5, 4.0]])  # two actions: scales -3 (std ~0.05) and 4 (std ~4.02)
+    x = jnp.array([[0.2, -0.7]])
+    for squash in (False, True):
+        free, capped = GaussianHead(squash=squash), GaussianHead(squash=squash, max_std=1.0)
+        std = np.log1p(np.exp([0.5, 4.0])) + 1e-3
+        np.testing.assert_allclose(free.std(raw)[0], std, rtol=1e-6)
+        np.testing.assert_allclose(capped.std(raw)[0], [std[0], 1.0], rtol=1e-6)  # only the large one moves
+        mean = np.array([0.1, -3.0]) if squash else np.tanh([0.1, -3.0])
+        sd = np.array([std[0], 1.0])
+        logp = np.sum(-0.5 * ((np.array([0.2, -0.7]) - mean) / sd) ** 2 - np.log(sd) - 0.5 * np.log(2 * np.pi))
+        if squash:
+            logp -= np.sum(np.log(1 - np.tanh([0.2, -0.7]) ** 2))
+        np.testing.assert_allclose(capped.log_prob(raw, x)[0], logp, rtol=1e-5)
+
+
 def test_gae_cuts_equal_gae_on_each_segment_separately():
     T, B, h = 6, 3, 3
     rng = np.random.default_rng(0)

@@ -86,6 +86,6 @@ def test_defaults_follow_the_device():
     assert capped.max_action_std == 1.0
     with pytest.raises(ConfigError, match="max_action_std must be >= 0"):
         config_from_args(build_parser().parse_args(["--env", "ant", "--max-action-std", "-1"]), accelerator=False)
-    with pytest.raises(ConfigError, match="max_action_std caps O2V's decoder std"):
-        config_from_args(build_parser().parse_args(["--env", "ant", "--algo", "ppo", "--max-action-std", "1"]),
-                         accelerator=False)
+    baseline = config_from_args(build_parser().parse_args(["--env", "ant", "--algo", "dac", "--max-action-std", "1"]),
+                                accelerator=False)
+    assert baseline.max_action_std == 1.0  # every algorithm's Gaussian head reads it

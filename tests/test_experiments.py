@@ -112,10 +112,21 @@ def test_transfer_summary_and_report_table():
     pairs = {"cartpole/o2v": {"pair": "cartpole", "algo": "o2v", "freeze_embeddings": False, "seeds": 2,
                               "task1_return": [800.0, 900.0], "task2_return": [100.0, 300.0]},
              "cartpole/o2v+frozen": {"pair": "cartpole", "algo": "o2v", "freeze_embeddings": True, "seeds": 1,
-                                     "task1_return": [850.0], "task2_return": [50.0]}}
+                                     "task1_return": [850.0], "task2_return": [50.0]},
+             "cartpole/o2v+std1": {"pair": "cartpole", "algo": "o2v", "freeze_embeddings": False,
+                                   "max_action_std": 1.0, "seeds": 1, "task1_return": [700.0], "task2_return": [600.0]}}
     summary = summarize(pairs)
     assert summary["cartpole"]["o2v"]["task1"] == 850.0 and summary["cartpole"]["o2v"]["task2_se"] == 100.0
     assert summary["cartpole"]["o2v+frozen"]["n"] == 1
+    assert summary["cartpole"]["o2v+std1"]["task2"] == 600.0  # a capped-std run is its own row
     table = report({"device": "cpu", "summary": summary})
     assert "| cartpole | o2v | 850.0 -> 200.0 ± 100.0 (n=2) | 857.9 -> 966.2 |" in table
     assert "| cartpole | o2v+frozen | 850.0 -> 50.0 ± — (n=1) |" in table
+    assert "| cartpole | o2v+std1 | 700.0 -> 600.0 ± — (n=1) | 857.9 -> 966.2 |" in table
+
+
+def test_transfer_cli_rejects_a_negative_std_cap_before_any_compile(capsys):
+    from experiments.transfer import main
+
+    assert main(["--pairs", "cartpole", "--algos", "ppo", "--max-action-std", "-1", "--out", "/nonexistent/t.json"]) == 2
+    assert "max_action_std must be >= 0" in capsys.readouterr().err

@@ -89,5 +89,5 @@ class AHPAgent(OptionCriticAgent):
 
 
 def make_ahp_agent(config, obs_size: int, action_size: int) -> AHPAgent:
-    return AHPAgent(network=option_network(config, action_size), head=GaussianHead(squash=config.squash_actions),
+    return AHPAgent(network=option_network(config, action_size), head=GaussianHead(squash=config.squash_actions, max_std=config.max_action_std),
                     obs_size=obs_size)

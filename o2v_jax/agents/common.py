@@ -47,15 +47,18 @@ class GaussianHead(NamedTuple):
 
     squash=False: mean tanh(loc), std softplus(.) + 1e-3, the sample is the action (O2V's
     decoder). squash=True: Brax's tanh-normal, the action is tanh(sample) and log-probs and
-    entropy carry the tanh log-determinant.
+    entropy carry the tanh log-determinant. max_std > 0 bounds the std (of the pre-squash
+    Gaussian when squashed), as `max_action_std` does O2V's decoder's.
     """
 
     squash: bool
+    max_std: float = 0.0
 
     def split(self, raw):
         loc, scale = jnp.split(raw, 2, axis=-1)
         mean = loc if self.squash else nn.tanh(loc)
-        return mean, nn.softplus(scale) + MIN_STD
+        std = nn.softplus(scale) + MIN_STD
+        return mean, (jnp.minimum(std, self.max_std) if self.max_std > 0 else std)
 
     def sample(self, raw, key, deterministic: bool):
         """(pre-squash sample, action for the environment, log-prob of the sample)."""

@@ -136,5 +136,5 @@ class DACAgent(OptionCriticAgent):
 
 
 def make_dac_agent(config, obs_size: int, action_size: int) -> DACAgent:
-    return DACAgent(network=option_network(config, action_size), head=GaussianHead(squash=config.squash_actions),
+    return DACAgent(network=option_network(config, action_size), head=GaussianHead(squash=config.squash_actions, max_std=config.max_action_std),
                     obs_size=obs_size)

@@ -96,4 +96,4 @@ def make_ppo_agent(config, obs_size: int, action_size: int) -> PPOAgent:
                          activation=config.actor_activation or "tanh", critic_hidden=tuple(config.critic_hidden),
                          critic_activation=config.critic_activation,
                          state_dependent_std=config.state_dependent_std, kernel_init=config.kernel_init)
-    return PPOAgent(network=network, head=GaussianHead(squash=config.squash_actions), obs_size=obs_size)
+    return PPOAgent(network=network, head=GaussianHead(squash=config.squash_actions, max_std=config.max_action_std), obs_size=obs_size)

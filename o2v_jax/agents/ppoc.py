@@ -94,5 +94,5 @@ class PPOCAgent(OptionCriticAgent):
 
 
 def make_ppoc_agent(config, obs_size: int, action_size: int) -> PPOCAgent:
-    return PPOCAgent(network=option_network(config, action_size), head=GaussianHead(squash=config.squash_actions),
+    return PPOCAgent(network=option_network(config, action_size), head=GaussianHead(squash=config.squash_actions, max_std=config.max_action_std),
                      obs_size=obs_size)
