@@ -12,7 +12,7 @@ import jax.numpy as jnp
 
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
-from o2v_jax.agents.common import GaussianHead, OptionCarry, call_and_return, two_mdp_targets
+from o2v_jax.agents.common import GaussianHead, OptionCarry, call_and_return, gaussian_head, two_mdp_targets
 from o2v_jax.agents.dac import OptionCriticAgent, OptionCriticNetwork, option_network
 from o2v_jax.agents.ppoc import arrival_value
 
@@ -89,5 +89,5 @@ class AHPAgent(OptionCriticAgent):
 
 
 def make_ahp_agent(config, obs_size: int, action_size: int) -> AHPAgent:
-    return AHPAgent(network=option_network(config, action_size), head=GaussianHead(squash=config.squash_actions, max_std=config.max_action_std),
+    return AHPAgent(network=option_network(config, action_size), head=gaussian_head(config),
                     obs_size=obs_size)

@@ -84,6 +84,11 @@ class GaussianHead(NamedTuple):
         return self.split(raw)[1]
 
 
+def gaussian_head(config) -> GaussianHead:
+    """The baselines' action head as `config` (a TrainConfig) sets it."""
+    return GaussianHead(squash=config.squash_actions, max_std=config.max_action_std)
+
+
 def _tanh_log_det(x):
     # log(1 - tanh(x)^2), written stably as Brax (and TFP) do.
     return 2.0 * (jnp.log(2.0) - x - jax.nn.softplus(-2.0 * x))

@@ -14,8 +14,8 @@ import jax.numpy as jnp
 
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
-from o2v_jax.agents.common import (MLP, GaussianHead, OptionCarry, PreviousOptionCarry, option_mlps,
-                                   two_mdp_targets)
+from o2v_jax.agents.common import (MLP, GaussianHead, OptionCarry, PreviousOptionCarry, gaussian_head,
+                                   option_mlps, two_mdp_targets)
 
 TINY = 1e-8  # keeps log pi_H finite where a probability is exactly 0
 
@@ -136,5 +136,5 @@ class DACAgent(OptionCriticAgent):
 
 
 def make_dac_agent(config, obs_size: int, action_size: int) -> DACAgent:
-    return DACAgent(network=option_network(config, action_size), head=GaussianHead(squash=config.squash_actions, max_std=config.max_action_std),
+    return DACAgent(network=option_network(config, action_size), head=gaussian_head(config),
                     obs_size=obs_size)

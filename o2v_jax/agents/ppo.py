@@ -8,7 +8,7 @@ import jax.numpy as jnp
 from o2v_jax import gae as gae_lib
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
-from o2v_jax.agents.common import MLP, GaussianHead
+from o2v_jax.agents.common import MLP, GaussianHead, gaussian_head
 
 
 class PPONetwork(nn.Module):
@@ -96,4 +96,4 @@ def make_ppo_agent(config, obs_size: int, action_size: int) -> PPOAgent:
                          activation=config.actor_activation or "tanh", critic_hidden=tuple(config.critic_hidden),
                          critic_activation=config.critic_activation,
                          state_dependent_std=config.state_dependent_std, kernel_init=config.kernel_init)
-    return PPOAgent(network=network, head=GaussianHead(squash=config.squash_actions, max_std=config.max_action_std), obs_size=obs_size)
+    return PPOAgent(network=network, head=gaussian_head(config), obs_size=obs_size)

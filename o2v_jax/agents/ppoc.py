@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from o2v_jax import gae as gae_lib
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
-from o2v_jax.agents.common import GaussianHead, OptionCarry, call_and_return
+from o2v_jax.agents.common import GaussianHead, OptionCarry, call_and_return, gaussian_head
 from o2v_jax.agents.dac import OptionCriticAgent, OptionCriticNetwork, option_network
 
 
@@ -94,5 +94,5 @@ class PPOCAgent(OptionCriticAgent):
 
 
 def make_ppoc_agent(config, obs_size: int, action_size: int) -> PPOCAgent:
-    return PPOCAgent(network=option_network(config, action_size), head=GaussianHead(squash=config.squash_actions, max_std=config.max_action_std),
+    return PPOCAgent(network=option_network(config, action_size), head=gaussian_head(config),
                      obs_size=obs_size)
