@@ -180,18 +180,19 @@ def summarize(results: dict, device: str, steps: int) -> dict:
 
 
 def write_report(record: dict, out: Path) -> None:
-    marks = sorted({min(m, record["steps"]) for m in (30e6, 60e6)})  # one column when the run is shorter than 30M
+    # Ratio by the step it is read at; a run shorter than 30M reads both at its end: one column.
+    s = record["summary"]
+    ratio_at = {min(m, record["steps"]): s[k] for m, k in ((30e6, "return_ratio_30M"), (60e6, "return_ratio_60M"))}
+    columns = " | ".join(f"return @{m / 1e6:g}M" for m in ratio_at)
     lines = [f"# Brax PPO parity: {record['env']}, {record['steps']:,} steps, {record['device']}", "",
-             "| trainer | seed | " + " | ".join(f"return @{m / 1e6:g}M" for m in marks) + " | final return | steady SPS |",
-             "|---|---|" + "---|" * len(marks) + "---|---|"]
+             f"| trainer | seed | {columns} | final return | steady SPS |",
+             "|---|---|" + "---|" * len(ratio_at) + "---|---|"]
     for who in ("ours", "brax"):
         for seed, r in record["results"][who].items():
             c = r["curve"]
-            at = " | ".join(f"{return_at(c, m):.1f}" for m in marks)
+            at = " | ".join(f"{return_at(c, m):.1f}" for m in ratio_at)
             lines.append(f"| {who} | {seed} | {at} | {c[-1]['eval_return']:.1f} | {r['sps_steady']:,.0f} |")
-    s, (at30, at60) = record["summary"], (f"{min(m, record['steps']) / 1e6:g}M" for m in (30e6, 60e6))
-    ratios = (f"return at {at30} {s['return_ratio_30M']:.3f}, at {at60} {s['return_ratio_60M']:.3f}" if len(marks) == 2
-              else f"return at {at30} {s['return_ratio_30M']:.3f}")
+    ratios = ", ".join(f"return at {m / 1e6:g}M {v:.3f}" for m, v in ratio_at.items())
     lines += ["", f"ours / Brax (medians over seeds): {ratios}, steady SPS {s['sps_ratio']:.3f}"]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     try:
