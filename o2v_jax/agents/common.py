@@ -42,13 +42,19 @@ def option_mlps(num_options: int, widths, out: int, activation: str, out_scale: 
     return batched(widths=tuple(widths), out=out, activation=activation, out_scale=out_scale, kernel_init=kernel_init)
 
 
+def action_std(scale: jax.Array, max_std: float = 0.0) -> jax.Array:
+    """softplus(scale) + MIN_STD, bounded by max_std when > 0 (every policy's std, O2V's too)."""
+    std = nn.softplus(scale) + MIN_STD
+    return jnp.minimum(std, max_std) if max_std > 0 else std
+
+
 class GaussianHead(NamedTuple):
     """The action distribution of a raw head output [..., 2A].
 
     squash=False: mean tanh(loc), std softplus(.) + 1e-3, the sample is the action (O2V's
     decoder). squash=True: Brax's tanh-normal, the action is tanh(sample) and log-probs and
     entropy carry the tanh log-determinant. max_std > 0 bounds the std (of the pre-squash
-    Gaussian when squashed), as `max_action_std` does O2V's decoder's.
+    Gaussian when squashed), see `action_std`.
     """
 
     squash: bool
@@ -57,8 +63,7 @@ class GaussianHead(NamedTuple):
     def split(self, raw):
         loc, scale = jnp.split(raw, 2, axis=-1)
         mean = loc if self.squash else nn.tanh(loc)
-        std = nn.softplus(scale) + MIN_STD
-        return mean, (jnp.minimum(std, self.max_std) if self.max_std > 0 else std)
+        return mean, action_std(scale, self.max_std)
 
     def sample(self, raw, key, deterministic: bool):
         """(pre-squash sample, action for the environment, log-prob of the sample)."""

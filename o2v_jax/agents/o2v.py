@@ -16,11 +16,10 @@ import jax.numpy as jnp
 
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
-from o2v_jax.agents.common import ACTIVATIONS, OptionCarry, PreviousOptionCarry, two_mdp_targets
+from o2v_jax.agents.common import ACTIVATIONS, OptionCarry, PreviousOptionCarry, action_std, two_mdp_targets
 from o2v_jax.agents.init import orthogonal
 from o2v_jax.config import HParams, TrainConfig
 
-MIN_STD = 1e-3
 
 
 class OptionAttention(nn.Module):
@@ -130,12 +129,9 @@ class O2VNetwork(nn.Module):
         act = ACTIVATIONS[self.activation]
         for layer in self.decoder:
             x = act(layer(x))
-        std = nn.softplus(self.std_head(x)) + MIN_STD
-        if self.max_action_std > 0:
-            # ReLU features are unbounded, and so is a softplus std on them: on reacher a few
-            # states' std grew into the hundreds while the median stayed < 0.1 (see README).
-            std = jnp.minimum(std, self.max_action_std)
-        return nn.tanh(self.mean_head(x)), std
+        # ReLU features are unbounded, and so is a softplus std on them: on reacher a few
+        # states' std grew into the hundreds while the median stayed < 0.1 (see README).
+        return nn.tanh(self.mean_head(x)), action_std(self.std_head(x), self.max_action_std)
 
     def q_values(self, obs):
         """Q_O[s, .] [B, K]."""
