@@ -222,7 +222,7 @@ def run_sweeps(args, sizes, out_dir: Path) -> list[dict]:
             add(measure_ours("o2v", env, n, 4, 1, sizes))
     if "options" in args.sweep:
         # O2V's curve first: its K=64 / K=4 ratio is the target, DAC's curve the comparison.
-        for algo in ("o2v", "dac"):
+        for algo in args.options_algos:
             for k in sizes["options"]:
                 add(measure_ours(algo, env, base, k, 1, sizes))
     if "seeds" in args.sweep:
@@ -299,6 +299,8 @@ def main(argv=None) -> int:
                    help="rows of the base sweep besides raw stepping with random actions and Brax PPO "
                         "(zero: raw stepping with zero actions; braxnet: our ppo with --preset brax)")
     p.add_argument("--options", type=int, nargs="+", default=None, help="K values of the options sweep")
+    p.add_argument("--options-algos", nargs="+", choices=("o2v", "dac"), default=["o2v", "dac"],
+                   help="algorithms of the options sweep, in this order")
     p.add_argument("--envs", type=int, nargs="+", default=None, help="num_envs values of the envs sweep")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="seed counts of the seeds sweep")
     p.add_argument("--seed-envs", type=int, default=None, help="envs per seed in the seeds sweep (default: the base)")
