@@ -204,8 +204,8 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
     summary = record.get("summary", {})
     lines = [f"Device: {record.get('device')}; {PROTOCOL['steps']:,} steps per seed. Final return = mean "
              "training-episode return over the last 10% of steps, mean ± s.e. over seeds (n).", "",
-             "| task | " + " | ".join(ALGOS) + " | O2V/PPO here | O2V/PPO authors |",
-             "|---|" + "---|" * (len(ALGOS) + 2)]
+             "| task | " + " | ".join(ALGOS) + " | O2V/PPO here | O2V/PPO authors | device |",
+             "|---|" + "---|" * (len(ALGOS) + 3)]
     for task in AUTHORS:
         if task not in summary:
             continue
@@ -216,7 +216,8 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
             cells.append("" if s is None else f"{fmt(s['mean'])} ± {fmt(s['se'])} ({s['n']})")
         here = (row["o2v"]["mean"] / row["ppo"]["mean"]) if "o2v" in row and "ppo" in row and row["ppo"]["mean"] else None
         authors = AUTHORS[task]["o2v"] / AUTHORS[task]["ppo"]
-        lines.append(f"| {task} | " + " | ".join(cells) + f" | {fmt(here, 2)} | {authors:.2f} |")
+        devices = ", ".join(sorted({r["device"] for r in record["pairs"].values() if r["task"] == task}))
+        lines.append(f"| {task} | " + " | ".join(cells) + f" | {fmt(here, 2)} | {authors:.2f} | {devices} |")
     counts = record.get("param_counts", {})
     if counts:
         lines += ["", "Parameters per agent (this engine's networks, the paper's sizes: K=4, d=40, 64-64):", "",

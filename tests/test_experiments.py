@@ -87,6 +87,29 @@ def test_brax_scale_report_table(tmp_path):
     assert text.startswith("head\n") and text.endswith("tail\n") and "old" not in text
 
 
+def test_mujoco_1m_report_names_each_tasks_device(tmp_path):
+    """Rows measured on different machines share one table: each row says where it ran, and
+    the O2V/PPO ratio is that of the two means."""
+    from experiments import mujoco_1m
+
+    def pair(task, algo, device, finals):
+        return {"task": task, "algo": algo, "device": device, "final_return": finals, "eval_return": finals,
+                "steps_to_90pct": [None] * len(finals), "params": 10,
+                "curve": {"step": [1], "return_per_seed": [[f] for f in finals]}}
+
+    record = {"pairs": {"swimmer/o2v": pair("swimmer", "o2v", "cpu", [60.0, 40.0]),
+                        "swimmer/ppo": pair("swimmer", "ppo", "cpu", [40.0, 40.0]),
+                        "halfcheetah/o2v": pair("halfcheetah", "o2v", "NVIDIA H200", [2000.0])},
+              "param_counts": {}}
+    mujoco_1m.save(record, tmp_path / "r.json")
+    readme = tmp_path / "README.md"
+    mujoco_1m.report(record, readme, tmp_path)
+    lines = {line.split(" | ")[0]: line for line in readme.read_text().splitlines() if line.startswith("| ")}
+    assert lines["| swimmer"].endswith("| 1.25 | 1.42 | cpu |")
+    assert lines["| halfcheetah"].endswith("| — | 1.21 | NVIDIA H200 |")
+    assert record["device"] == "NVIDIA H200, cpu"
+
+
 def test_write_section_replaces_only_between_its_markers(tmp_path):
     from experiments.mujoco_1m import write_section
 
