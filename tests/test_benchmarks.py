@@ -123,6 +123,22 @@ def test_throughput_rejects_bad_sizes_and_envs_before_compiling(capsys):
     assert "unknown env" in capsys.readouterr().err
 
 
+def test_throughput_options_sweep_runs_the_chosen_algorithms_in_order(monkeypatch, tmp_path):
+    """--options-algos dac runs DAC's K curve alone (O2V's is the default's first)."""
+    from benchmarks import throughput
+
+    calls = []
+    monkeypatch.setattr(throughput, "measure_ours",
+                        lambda algo, env, n, k, seeds, sizes, **kw: calls.append((algo, k)) or {"name": algo})
+    monkeypatch.setattr(throughput, "write", lambda rows, out_dir: tmp_path / "t.json")
+    args = ["--sweep", "options", "--options", "64", "4", "--no-brax", "--out-dir", str(tmp_path)]
+    assert throughput.main(args + ["--options-algos", "dac"]) == 0
+    assert calls == [("dac", 64), ("dac", 4)]
+    calls.clear()
+    assert throughput.main(args) == 0
+    assert calls == [("o2v", 64), ("o2v", 4), ("dac", 64), ("dac", 4)]
+
+
 def test_throughput_file_merges_rows_by_configuration(tmp_path):
     from benchmarks.throughput import write
 
