@@ -4,6 +4,7 @@
     python -m experiments.mujoco_1m --tasks reacher --algos o2v ppo --seeds 10
     python -m experiments.mujoco_1m --params-only                   # parameter counts, no training
     python -m experiments.mujoco_1m --report                        # tables + plots from the JSON
+    python -m experiments.mujoco_1m --merge side.json               # add another run's --out, then report
 
 One process per call; each (task, algo) pair trains all its seeds in one jitted, vmapped run
 (`o2v_jax.presets.paper`), then a deterministic evaluation. Results go to
@@ -173,6 +174,14 @@ def save(record: dict, path: Path) -> None:
     path.write_text(json.dumps(record, indent=1))
 
 
+def merge(record: dict, side: dict) -> None:
+    """Add a side file's pairs (another run's --out: a GPU call's, a second CPU job's) to
+    `record`, replacing pairs of the same task/algo, and its parameter counts."""
+    record["pairs"].update(side.get("pairs", {}))
+    for task, counts in side.get("param_counts", {}).items():
+        record["param_counts"].setdefault(task, {}).update(counts)
+
+
 def fmt(x, digits=1):
     return "—" if x is None else f"{x:,.{digits}f}"
 
@@ -267,6 +276,8 @@ def main(argv=None) -> int:
     p.add_argument("--runs-dir", default="runs/mujoco_1m")
     p.add_argument("--params-only", action="store_true", help="record parameter counts of every task x algo")
     p.add_argument("--report", action="store_true", help="only rebuild the README table and plots")
+    p.add_argument("--merge", nargs="+", metavar="FILE", default=None,
+                   help="add the pairs of side files (other runs' --out) to --out, then rebuild the report")
     p.add_argument("--re-eval", action="store_true",
                    help="recompute the deterministic eval of pairs already run, from their run directories")
     args = p.parse_args(argv)
@@ -291,7 +302,15 @@ def main(argv=None) -> int:
     readme, plots = HERE / "README.md", HERE / "results"
     if out.resolve() != RESULTS.resolve():  # a side run (another --out) leaves the committed report alone
         readme, plots = out.with_suffix(".md"), out.parent
-    if args.report:
+    if args.merge:
+        missing = [f for f in args.merge if not Path(f).is_file()]
+        if missing:
+            print(f"error: no such file to merge: {', '.join(missing)}", file=sys.stderr)
+            return 2
+        for f in args.merge:
+            merge(record, json.loads(Path(f).read_text()))
+        save(record, out)
+    if args.report or args.merge:
         report(record, readme, plots)
         return 0
     from o2v_jax import presets

@@ -5,6 +5,7 @@ task 1, then 1M on task 2 with everything carried over; O2V vs PPO vs DAC, seeds
     python -m experiments.transfer --pairs cheetah --algos o2v --freeze-embeddings
     python -m experiments.transfer --pairs reacher --max-action-std 1   # action std <= 1
     python -m experiments.transfer --report
+    python -m experiments.transfer --merge side.json            # add another run's --out to the results
 
 Each (pair, algo) is one `o2v_jax.run.train` call with `transfer_env` set (the paper protocol of
 `presets.paper`, 2M steps, switch at 1M). Task-k return = the mean training-episode return over
@@ -87,6 +88,13 @@ def summarize(pairs: dict) -> dict:
     return out
 
 
+def save(record: dict, out: Path) -> None:
+    record["summary"] = summarize(record["pairs"])
+    record["device"] = ", ".join(sorted({x["device"] for x in record["pairs"].values()}))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=1))
+
+
 def report(record: dict) -> str:
     lines = [f"Device: {record.get('device')}. Return at the end of task 1 -> end of task 2 (mean over seeds, "
              "task 2 +- s.e.); authors' numbers beside.", "", "| pair | algo | here | authors |", "|---|---|---|---|"]
@@ -140,6 +148,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=str(RESULTS))
     p.add_argument("--runs-dir", default="runs/transfer")
     p.add_argument("--report", action="store_true", help="only print the table from the JSON")
+    p.add_argument("--merge", nargs="+", metavar="FILE", default=None,
+                   help="add the pairs of side files (other runs' --out) to --out, then report")
     args = p.parse_args(argv)
     bad = [x for x in args.pairs if x not in TRANSFER_PAIRS]
     if bad:
@@ -147,7 +157,15 @@ def main(argv=None) -> int:
         return 2
     out = Path(args.out)
     record = json.loads(out.read_text()) if out.exists() else {"pairs": {}}
-    if not args.report:
+    if args.merge:
+        missing = [f for f in args.merge if not Path(f).is_file()]
+        if missing:
+            print(f"error: no such file to merge: {', '.join(missing)}", file=sys.stderr)
+            return 2
+        for f in args.merge:
+            record["pairs"].update(json.loads(Path(f).read_text())["pairs"])
+        save(record, out)
+    elif not args.report:
         import jax
 
         from o2v_jax.config import ConfigError, validate
@@ -169,10 +187,7 @@ def main(argv=None) -> int:
                     continue
                 r = run_pair(pair, algo, args)
                 record["pairs"][key] = r
-                record["summary"] = summarize(record["pairs"])
-                record["device"] = ", ".join(sorted({x["device"] for x in record["pairs"].values()}))
-                out.parent.mkdir(parents=True, exist_ok=True)
-                out.write_text(json.dumps(record, indent=1))
+                save(record, out)
                 s1, s2 = mean_se(r["task1_return"]), mean_se(r["task2_return"])
                 print(f"{key}: task 1 {fmt(s1['mean'])} -> task 2 {fmt(s2['mean'])} ({r['wall_s']:.0f}s)", flush=True)
     text = report(record)

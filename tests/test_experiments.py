@@ -1,5 +1,7 @@
 """The reproduction script's statistics, against hand-computed values."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -108,6 +110,40 @@ def test_mujoco_1m_report_names_each_tasks_device(tmp_path):
     assert lines["| swimmer"].endswith("| 1.25 | 1.42 | cpu |")
     assert lines["| halfcheetah"].endswith("| — | 1.21 | NVIDIA H200 |")
     assert record["device"] == "NVIDIA H200, cpu"
+
+
+def test_merge_adds_side_files_pairs_and_refuses_missing_files(tmp_path, capsys):
+    """A GPU call's or a second job's --out merges into the results: its pairs replace those of
+    the same key, the others stay, and summary and device are rebuilt."""
+    from experiments import mujoco_1m, transfer
+
+    def m1m_pair(task, algo, device, finals):
+        return {"task": task, "algo": algo, "device": device, "final_return": finals, "eval_return": finals,
+                "steps_to_90pct": [None], "params": 10, "curve": {"step": [1], "return_per_seed": [finals]}}
+
+    main, side = tmp_path / "m.json", tmp_path / "side.json"
+    main.write_text(json.dumps({"pairs": {"swimmer/o2v": m1m_pair("swimmer", "o2v", "cpu", [50.0]),
+                                          "ant/o2v": m1m_pair("ant", "o2v", "cpu", [1.0])}, "param_counts": {}}))
+    side.write_text(json.dumps({"pairs": {"ant/o2v": m1m_pair("ant", "o2v", "NVIDIA H200", [900.0])},
+                                "param_counts": {"ant": {"o2v": 30}}}))
+    assert mujoco_1m.main(["--merge", str(side), "--out", str(main)]) == 0
+    merged = json.loads(main.read_text())
+    assert merged["summary"]["ant"]["o2v"]["mean"] == 900.0 and merged["summary"]["swimmer"]["o2v"]["mean"] == 50.0
+    assert merged["device"] == "NVIDIA H200, cpu" and merged["param_counts"] == {"ant": {"o2v": 30}}
+    assert mujoco_1m.main(["--merge", str(tmp_path / "nope.json"), "--out", str(main)]) == 2
+    assert "no such file" in capsys.readouterr().err
+
+    def tr_pair(device, t1, t2):
+        return {"pair": "fish", "algo": "ppo", "device": device, "task1_return": [t1], "task2_return": [t2],
+                "freeze_embeddings": False, "max_action_std": 0.0, "seeds": 1,
+                "curve": {"step": [1], "return_per_seed": [[t2]]}}
+
+    out, side = tmp_path / "t.json", tmp_path / "tside.json"
+    side.write_text(json.dumps({"pairs": {"fish/ppo": tr_pair("cpu", 500.0, 400.0)}}))
+    assert transfer.main(["--merge", str(side), "--out", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert record["summary"]["fish"]["ppo"]["task2"] == 400.0 and record["device"] == "cpu"
+    assert transfer.main(["--merge", str(tmp_path / "nope.json"), "--out", str(out)]) == 2
 
 
 def test_write_section_replaces_only_between_its_markers(tmp_path):
