@@ -182,6 +182,15 @@ def merge(record: dict, side: dict) -> None:
         record["param_counts"].setdefault(task, {}).update(counts)
 
 
+def read_side_files(paths) -> list[dict] | None:
+    """The JSON records of `--merge` files; None (and an error line) if any is missing."""
+    missing = [f for f in paths if not Path(f).is_file()]
+    if missing:
+        print(f"error: no such file to merge: {', '.join(missing)}", file=sys.stderr)
+        return None
+    return [json.loads(Path(f).read_text()) for f in paths]
+
+
 def fmt(x, digits=1):
     return "—" if x is None else f"{x:,.{digits}f}"
 
@@ -303,12 +312,11 @@ def main(argv=None) -> int:
     if out.resolve() != RESULTS.resolve():  # a side run (another --out) leaves the committed report alone
         readme, plots = out.with_suffix(".md"), out.parent
     if args.merge:
-        missing = [f for f in args.merge if not Path(f).is_file()]
-        if missing:
-            print(f"error: no such file to merge: {', '.join(missing)}", file=sys.stderr)
+        sides = read_side_files(args.merge)
+        if sides is None:
             return 2
-        for f in args.merge:
-            merge(record, json.loads(Path(f).read_text()))
+        for side in sides:
+            merge(record, side)
         save(record, out)
     if args.report or args.merge:
         report(record, readme, plots)

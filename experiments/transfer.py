@@ -20,7 +20,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from experiments.mujoco_1m import final_returns, fmt, mean_curve, mean_se, train_fresh, write_section
+from experiments.mujoco_1m import (final_returns, fmt, mean_curve, mean_se, read_side_files, train_fresh,
+                                   write_section)
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "transfer.json"
@@ -158,12 +159,11 @@ def main(argv=None) -> int:
     out = Path(args.out)
     record = json.loads(out.read_text()) if out.exists() else {"pairs": {}}
     if args.merge:
-        missing = [f for f in args.merge if not Path(f).is_file()]
-        if missing:
-            print(f"error: no such file to merge: {', '.join(missing)}", file=sys.stderr)
+        sides = read_side_files(args.merge)
+        if sides is None:
             return 2
-        for f in args.merge:
-            record["pairs"].update(json.loads(Path(f).read_text())["pairs"])
+        for side in sides:
+            record["pairs"].update(side["pairs"])
         save(record, out)
     elif not args.report:
         import jax
