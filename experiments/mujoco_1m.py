@@ -166,29 +166,38 @@ def load(path: Path) -> dict:
     return {"protocol": PROTOCOL, "pairs": {}, "param_counts": {}}
 
 
-def save(record: dict, path: Path) -> None:
-    record["summary"] = summarize(record["pairs"])
+def write_record(record: dict, path: Path, summary: dict) -> None:
+    """Write a results file (this script's or experiments/transfer.py's) with its summary and
+    the devices its pairs ran on."""
+    record["summary"] = summary
     devices = sorted({r["device"] for r in record["pairs"].values()})
     record["device"] = ", ".join(devices) if devices else None
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(record, indent=1))
 
 
+def save(record: dict, path: Path) -> None:
+    write_record(record, path, summarize(record["pairs"]))
+
+
 def merge(record: dict, side: dict) -> None:
     """Add a side file's pairs (another run's --out: a GPU call's, a second CPU job's) to
-    `record`, replacing pairs of the same task/algo, and its parameter counts."""
+    `record`, replacing pairs of the same key, and its parameter counts (mujoco_1m's files)."""
     record["pairs"].update(side.get("pairs", {}))
     for task, counts in side.get("param_counts", {}).items():
-        record["param_counts"].setdefault(task, {}).update(counts)
+        record.setdefault("param_counts", {}).setdefault(task, {}).update(counts)
 
 
-def read_side_files(paths) -> list[dict] | None:
-    """The JSON records of `--merge` files; None (and an error line) if any is missing."""
+def merge_files(record: dict, paths) -> bool:
+    """`--merge`: merge every side file into `record`; False (one error line, nothing merged)
+    if any is missing."""
     missing = [f for f in paths if not Path(f).is_file()]
     if missing:
         print(f"error: no such file to merge: {', '.join(missing)}", file=sys.stderr)
-        return None
-    return [json.loads(Path(f).read_text()) for f in paths]
+        return False
+    for f in paths:
+        merge(record, json.loads(Path(f).read_text()))
+    return True
 
 
 def fmt(x, digits=1):
@@ -312,11 +321,8 @@ def main(argv=None) -> int:
     if out.resolve() != RESULTS.resolve():  # a side run (another --out) leaves the committed report alone
         readme, plots = out.with_suffix(".md"), out.parent
     if args.merge:
-        sides = read_side_files(args.merge)
-        if sides is None:
+        if not merge_files(record, args.merge):
             return 2
-        for side in sides:
-            merge(record, side)
         save(record, out)
     if args.report or args.merge:
         report(record, readme, plots)

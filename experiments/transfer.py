@@ -20,8 +20,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from experiments.mujoco_1m import (final_returns, fmt, mean_curve, mean_se, read_side_files, train_fresh,
-                                   write_section)
+from experiments.mujoco_1m import (final_returns, fmt, mean_curve, mean_se, merge_files, train_fresh,
+                                   write_record, write_section)
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "transfer.json"
@@ -90,10 +90,7 @@ def summarize(pairs: dict) -> dict:
 
 
 def save(record: dict, out: Path) -> None:
-    record["summary"] = summarize(record["pairs"])
-    record["device"] = ", ".join(sorted({x["device"] for x in record["pairs"].values()}))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(record, indent=1))
+    write_record(record, out, summarize(record["pairs"]))
 
 
 def report(record: dict) -> str:
@@ -159,11 +156,8 @@ def main(argv=None) -> int:
     out = Path(args.out)
     record = json.loads(out.read_text()) if out.exists() else {"pairs": {}}
     if args.merge:
-        sides = read_side_files(args.merge)
-        if sides is None:
+        if not merge_files(record, args.merge):
             return 2
-        for side in sides:
-            record["pairs"].update(side["pairs"])
         save(record, out)
     elif not args.report:
         import jax
