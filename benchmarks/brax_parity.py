@@ -95,8 +95,10 @@ def train_brax(env: str, settings: dict, seed: int) -> dict:
 
     def progress(step, metrics):
         if "eval/episode_reward" in metrics:
-            curve.append({"step": int(step), "eval_return": float(metrics["eval/episode_reward"]),
-                          "wall_s": round(time.perf_counter() - t0, 2)})
+            point = {"step": int(step), "eval_return": float(metrics["eval/episode_reward"]),
+                     "wall_s": round(time.perf_counter() - t0, 2)}
+            train = brax_training_diagnostics(metrics, settings.get("entropy_cost", BRAX_ENTROPY_COST))
+            curve.append(dict(point, train=train) if train else point)
         if "training/sps" in metrics:
             sps.append(float(metrics["training/sps"]))
 
@@ -175,6 +177,30 @@ def training_diagnostics(metrics: dict) -> dict:
             v = float(metrics[k])
             out[k] = v if np.isfinite(v) else None
     return out
+
+
+# brax.training.agents.ppo.train's default entropy_cost.
+BRAX_ENTROPY_COST = 1e-4
+
+
+def brax_training_diagnostics(metrics: dict, entropy_cost: float) -> dict:
+    """Brax's logged training losses (of the epoch before an eval) in our diagnostics' terms,
+    so the two trainers' curves can be compared point by point: Brax's entropy_loss is
+    -entropy_cost * entropy (the same one-sample tanh-Gaussian estimate as ours), and its v_loss
+    is 0.25 * mean squared error where our action_value_loss is 0.5 *; its policy_dist_mean_std
+    is our action_std (the pre-tanh Gaussian's). Its kl_mean is the analytic KL to the acting
+    policy, not our sampled approx_kl, so it keeps its own name. {} before any training."""
+    out = {}
+    if "training/policy_dist_mean_std" in metrics:
+        out["action_std"] = float(metrics["training/policy_dist_mean_std"])
+    if "training/entropy_loss" in metrics and entropy_cost > 0:
+        out["action_entropy"] = -float(metrics["training/entropy_loss"]) / entropy_cost
+    if "training/v_loss" in metrics:
+        out["action_value_loss"] = 2.0 * float(metrics["training/v_loss"])
+    for name in ("kl_mean", "policy_loss", "total_loss"):
+        if f"training/{name}" in metrics:
+            out[name] = float(metrics[f"training/{name}"])
+    return {k: (v if np.isfinite(v) else None) for k, v in out.items()}
 
 
 def return_at(curve: list[dict], step: float) -> float:

@@ -243,3 +243,18 @@ def test_parity_curve_of_ours_carries_training_diagnostics():
         assert set(point["train"]) == set(TRAIN_DIAGNOSTICS)
         assert point["train"]["action_std"] > 0 and point["train"]["grad_norm"] > 0
     json.loads(json.dumps(curve, allow_nan=False))
+
+
+def test_brax_training_losses_map_to_our_diagnostics_by_hand():
+    """Brax logs entropy_loss = -cost * entropy and v_loss = 0.25 * MSE; ours are the entropy
+    and 0.5 * MSE. Values picked so each conversion is checkable by hand."""
+    from benchmarks.brax_parity import brax_training_diagnostics
+
+    metrics = {"training/sps": 9e5, "training/entropy_loss": 0.03, "training/v_loss": 200.0,
+               "training/policy_dist_mean_std": 0.4, "training/kl_mean": 0.02, "training/policy_loss": -0.1,
+               "training/total_loss": 199.93, "eval/episode_reward": 1000.0}
+    out = brax_training_diagnostics(metrics, entropy_cost=1e-2)
+    assert out == {"action_entropy": -3.0, "action_value_loss": 400.0, "action_std": 0.4, "kl_mean": 0.02,
+                   "policy_loss": -0.1, "total_loss": 199.93}
+    assert brax_training_diagnostics({"eval/episode_reward": 0.0}, entropy_cost=1e-2) == {}
+    assert brax_training_diagnostics({"training/v_loss": float("nan")}, 1e-2) == {"action_value_loss": None}
