@@ -55,6 +55,24 @@ def variant(freeze_embeddings: bool, max_action_std: float) -> str:
     return ("+frozen" if freeze_embeddings else "") + (f"+std{max_action_std:g}" if max_action_std > 0 else "")
 
 
+def device_tag(device: str) -> str:
+    """'' for CPU rows, '@gpu' for accelerator rows: the two run different envs-per-seed splits
+    of the same protocol (64 x 128 on a CPU, 256 x 32 on a GPU) and different seed counts, so
+    both stay in the file side by side instead of one replacing the other."""
+    return "" if device.lower() == "cpu" else "@gpu"
+
+
+def row_key(pair: str, algo: str, freeze_embeddings: bool, max_action_std: float, device: str) -> str:
+    return f"{pair}/{algo}{variant(freeze_embeddings, max_action_std)}{device_tag(device)}"
+
+
+def rekeyed(pairs: dict) -> dict:
+    """A results file's rows under the keys `row_key` gives them (files written before the
+    device tag keyed GPU rows like CPU ones)."""
+    return {row_key(r["pair"], r["algo"], r["freeze_embeddings"], r.get("max_action_std", 0.0), r["device"]): r
+            for r in pairs.values()}
+
+
 def run_pair(pair: str, algo: str, args) -> dict:
     import jax
 
@@ -82,11 +100,12 @@ def run_pair(pair: str, algo: str, args) -> dict:
 def summarize(pairs: dict) -> dict:
     out = {}
     for r in pairs.values():
-        key = r["algo"] + variant(r["freeze_embeddings"], r.get("max_action_std", 0.0))
+        key = row_key(r["pair"], r["algo"], r["freeze_embeddings"], r.get("max_action_std", 0.0),
+                      r["device"]).split("/", 1)[1]
         out.setdefault(r["pair"], {})[key] = {"task1": mean_se(r["task1_return"])["mean"],
                                               "task2": mean_se(r["task2_return"])["mean"],
                                               "task2_se": mean_se(r["task2_return"])["se"], "n": r["seeds"],
-                                              "num_envs": r.get("num_envs")}
+                                              "num_envs": r.get("num_envs"), "device": r["device"]}
     return out
 
 
@@ -95,15 +114,16 @@ def save(record: dict, out: Path) -> None:
 
 
 def report(record: dict) -> str:
-    lines = [f"Device: {record.get('device')}. Return at the end of task 1 -> end of task 2 (mean over seeds, "
-             "task 2 +- s.e.; n seeds of that many envs each); authors' numbers beside.", "",
-             "| pair | algo | here | authors |", "|---|---|---|---|"]
+    lines = [f"Devices: {record.get('device')}. Return at the end of task 1 -> end of task 2 (mean over seeds, "
+             "task 2 +- s.e.; n seeds of that many envs each); authors' numbers beside. `@gpu` rows ran on "
+             "the named GPU with the seeds vmapped, the others on CPU.", "",
+             "| pair | algo | here | device | authors |", "|---|---|---|---|---|"]
     for pair, algos in record.get("summary", {}).items():
         for algo, s in algos.items():
-            a = AUTHORS.get(pair, {}).get(algo.split("+")[0])
+            a = AUTHORS.get(pair, {}).get(algo.split("+")[0].split("@")[0])
             envs = f", {s['num_envs']} envs" if s.get("num_envs") else ""
             lines.append(f"| {pair} | {algo} | {fmt(s['task1'])} -> {fmt(s['task2'])} ± {fmt(s['task2_se'])} "
-                         f"(n={s['n']}{envs}) | {'' if a is None else f'{a[0]} -> {a[1]}'} |")
+                         f"(n={s['n']}{envs}) | {s.get('device', '')} | {'' if a is None else f'{a[0]} -> {a[1]}'} |")
     return "\n".join(lines)
 
 
@@ -158,9 +178,12 @@ def main(argv=None) -> int:
         return 2
     out = Path(args.out)
     record = json.loads(out.read_text()) if out.exists() else {"pairs": {}}
+    record["pairs"] = rekeyed(record["pairs"])
     if args.merge:
-        if not merge_files(record, args.merge):
+        side = {"pairs": {}}
+        if not merge_files(side, args.merge):
             return 2
+        record["pairs"].update(rekeyed(side["pairs"]))
         save(record, out)
     elif not args.report:
         import jax
@@ -182,7 +205,7 @@ def main(argv=None) -> int:
         device = jax.devices()[0].device_kind
         for pair in args.pairs:
             for algo in args.algos:
-                key = f"{pair}/{algo}{variant(args.freeze_embeddings, args.max_action_std)}"
+                key = row_key(pair, algo, args.freeze_embeddings, args.max_action_std, device)
                 old = record["pairs"].get(key)
                 if (old and old["device"] == device and old["seeds"] == args.seeds
                         and old.get("num_envs", args.num_envs) == args.num_envs):

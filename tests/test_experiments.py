@@ -168,23 +168,52 @@ def test_mean_curve_skips_points_without_episodes():
 def test_transfer_summary_and_report_table():
     from experiments.transfer import report, summarize
 
-    pairs = {"cartpole/o2v": {"pair": "cartpole", "algo": "o2v", "freeze_embeddings": False, "seeds": 2,
-                              "task1_return": [800.0, 900.0], "task2_return": [100.0, 300.0]},
-             "cartpole/o2v+frozen": {"pair": "cartpole", "algo": "o2v", "freeze_embeddings": True, "seeds": 1,
-                                     "task1_return": [850.0], "task2_return": [50.0]},
-             "cartpole/o2v+std1": {"pair": "cartpole", "algo": "o2v", "freeze_embeddings": False,
-                                   "max_action_std": 1.0, "seeds": 1, "task1_return": [700.0], "task2_return": [600.0]},
-             "fish/dac": {"pair": "fish", "algo": "dac", "freeze_embeddings": False, "seeds": 1, "num_envs": 64,
-                          "task1_return": [500.0], "task2_return": [400.0]}}
+    row = {"freeze_embeddings": False, "device": "cpu"}
+    pairs = {"cartpole/o2v": dict(row, pair="cartpole", algo="o2v", seeds=2,
+                                  task1_return=[800.0, 900.0], task2_return=[100.0, 300.0]),
+             "cartpole/o2v+frozen": dict(row, pair="cartpole", algo="o2v", freeze_embeddings=True, seeds=1,
+                                         task1_return=[850.0], task2_return=[50.0]),
+             "cartpole/o2v+std1": dict(row, pair="cartpole", algo="o2v", max_action_std=1.0, seeds=1,
+                                       task1_return=[700.0], task2_return=[600.0]),
+             "fish/dac": dict(row, pair="fish", algo="dac", seeds=1, num_envs=64,
+                              task1_return=[500.0], task2_return=[400.0]),
+             "fish/dac@gpu": dict(row, pair="fish", algo="dac", seeds=2, num_envs=256, device="NVIDIA H100",
+                                  task1_return=[600.0, 700.0], task2_return=[500.0, 500.0])}
     summary = summarize(pairs)
     assert summary["cartpole"]["o2v"]["task1"] == 850.0 and summary["cartpole"]["o2v"]["task2_se"] == 100.0
     assert summary["cartpole"]["o2v+frozen"]["n"] == 1
     assert summary["cartpole"]["o2v+std1"]["task2"] == 600.0  # a capped-std run is its own row
+    assert summary["fish"]["dac@gpu"]["task1"] == 650.0 and summary["fish"]["dac"]["task1"] == 500.0
     table = report({"device": "cpu", "summary": summary})
-    assert "| cartpole | o2v | 850.0 -> 200.0 ± 100.0 (n=2) | 857.9 -> 966.2 |" in table
-    assert "| cartpole | o2v+frozen | 850.0 -> 50.0 ± — (n=1) |" in table
-    assert "| cartpole | o2v+std1 | 700.0 -> 600.0 ± — (n=1) | 857.9 -> 966.2 |" in table
-    assert "| fish | dac | 500.0 -> 400.0 ± — (n=1, 64 envs) | 670.5 -> 503.9 |" in table  # envs per seed shown
+    assert "| cartpole | o2v | 850.0 -> 200.0 ± 100.0 (n=2) | cpu | 857.9 -> 966.2 |" in table
+    assert "| cartpole | o2v+frozen | 850.0 -> 50.0 ± — (n=1) | cpu |" in table
+    assert "| cartpole | o2v+std1 | 700.0 -> 600.0 ± — (n=1) | cpu | 857.9 -> 966.2 |" in table
+    assert "| fish | dac | 500.0 -> 400.0 ± — (n=1, 64 envs) | cpu | 670.5 -> 503.9 |" in table  # envs per seed shown
+    assert "| fish | dac@gpu | 650.0 -> 500.0 ± 0.0 (n=2, 256 envs) | NVIDIA H100 | 670.5 -> 503.9 |" in table
+
+
+def test_transfer_merge_keeps_cpu_rows_beside_gpu_rows_of_the_same_pair(tmp_path):
+    """A GPU side file keyed the old way ('cartpole/ppo') must not replace the CPU row."""
+    import json
+
+    from experiments.transfer import main
+
+    def row(device, seeds, task2):
+        return {"pair": "cartpole", "algo": "ppo", "freeze_embeddings": False, "device": device, "seeds": seeds,
+                "num_envs": 64 if device == "cpu" else 256, "steps_per_task": 10, "task1_return": [1.0] * seeds,
+                "task2_return": [task2] * seeds, "curve": {"step": [10], "return_per_seed": [[1.0]] * seeds}}
+
+    out, side = tmp_path / "t.json", tmp_path / "side.json"
+    out.write_text(json.dumps({"pairs": {"cartpole/ppo": row("cpu", 5, 670.0)}}))
+    side.write_text(json.dumps({"pairs": {"cartpole/ppo": row("NVIDIA H100 80GB HBM3", 10, 400.0)}}))
+    assert main(["--out", str(out), "--merge", str(side)]) == 0
+    merged = json.loads(out.read_text())
+    assert set(merged["pairs"]) == {"cartpole/ppo", "cartpole/ppo@gpu"}
+    assert merged["summary"]["cartpole"]["ppo"]["task2"] == 670.0
+    assert merged["summary"]["cartpole"]["ppo@gpu"] == {"task1": 1.0, "task2": 400.0, "task2_se": 0.0, "n": 10,
+                                                         "num_envs": 256, "device": "NVIDIA H100 80GB HBM3"}
+    assert merged["device"] == "NVIDIA H100 80GB HBM3, cpu"
+    assert main(["--out", str(out), "--merge", str(tmp_path / "missing.json")]) == 2
 
 
 def test_transfer_cli_rejects_envs_that_do_not_divide_the_update_before_any_compile(capsys):
