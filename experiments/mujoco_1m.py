@@ -10,7 +10,8 @@ One process per call; each (task, algo) pair trains all its seeds in one jitted,
 (`o2v_jax.presets.paper`), then a deterministic evaluation. Results go to
 experiments/results/mujoco_1m.json after every pair, so a call cut off by a time limit keeps
 what it finished and the next call continues (pairs already there with the same protocol and
-device are skipped). The report (experiments/README.md section between the RESULTS markers,
+device are skipped; the pair that was cut off resumes from the checkpoint its SIGTERM wrote in
+--runs-dir, if that is still there and holds the same config). The report (experiments/README.md section between the RESULTS markers,
 and PNG learning curves) is rebuilt from the JSON.
 
 Final return (per seed): the mean return of the training episodes that finished in the last
@@ -93,15 +94,33 @@ def steps_to_fraction(curve_steps, curve_returns, final: float, first: float, fr
     return None
 
 
-def train_fresh(config, out: Path, **options) -> tuple[dict, list[dict]]:
-    """Train `config` into a fresh `out` (an earlier, cut-off attempt is removed); (summary, log records)."""
+def resumable(config, out: Path) -> bool:
+    """Whether `out` holds a cut-off run of exactly `config` (its config.json, as the trainer
+    writes it, and at least one checkpoint) that can be continued instead of redone."""
+    from o2v_jax import checkpoint
+    from o2v_jax.config import to_dict
+
+    try:
+        earlier = checkpoint.load_config(out)
+    except checkpoint.CheckpointError:
+        return False
+    resolved = replace(config, iterations_per_chunk=config.chunk_iterations)
+    return to_dict(earlier) == to_dict(resolved) and bool(checkpoint.available_steps(out))
+
+
+def train_or_resume(config, out: Path, **options) -> tuple[dict, list[dict]]:
+    """Train `config` into `out`; (summary, log records). A run of the same config that an
+    earlier call left cut off there (a SIGTERM at a time limit writes a checkpoint) is resumed
+    from its last checkpoint; anything else in `out` is removed first."""
     import shutil
 
     from o2v_jax.run import RunOptions, train
 
-    if out.exists():
+    resume = resumable(config, out)
+    if out.exists() and not resume:
         shutil.rmtree(out)
-    summary = train(config, out, RunOptions(progress=False, quiet=True, tensorboard=False, keep_checkpoints=1, **options))
+    summary = train(config, out, RunOptions(progress=False, quiet=True, tensorboard=False, keep_checkpoints=1,
+                                            resume=resume, **options))
     records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
     return summary, records
 
@@ -120,7 +139,7 @@ def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
     config = replace(presets.paper(task, algo, args.num_envs), num_seeds=args.seeds, total_steps=args.steps)
     out = run_dir(runs_dir, task, algo)
     t0 = time.perf_counter()
-    summary, records = train_fresh(config, out)
+    summary, records = train_or_resume(config, out)
     finals = final_returns(records, config.steps_total, PROTOCOL["final_window"])
     ev = evaluate(out, episodes=args.eval_episodes, deterministic=True, write=True)
     steps = [r["step"] for r in records]
@@ -135,6 +154,7 @@ def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
         "final_return": finals, "eval_return": ev["mean_return_per_seed"], "steps_to_90pct": to90,
         "curve": {"step": steps, "return_per_seed": per_seed_curves},
         "params": count_params(config), "wall_s": round(time.perf_counter() - t0, 1),
+        "resumed_from_step": summary["resumed_from_step"],
         "compile_s": summary["compile_s"], "sps_train": summary["sps_train"],
     }
 

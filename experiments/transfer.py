@@ -10,7 +10,8 @@ task 1, then 1M on task 2 with everything carried over; O2V vs PPO vs DAC, seeds
 Each (pair, algo) is one `o2v_jax.run.train` call with `transfer_env` set (the paper protocol of
 `presets.paper`, 2M steps, switch at 1M). Task-k return = the mean training-episode return over
 the last 10% of that task's steps (as in experiments/mujoco_1m.py). Results go to
-experiments/results/transfer.json after every pair; pairs already there are skipped.
+experiments/results/transfer.json after every pair; pairs already there are skipped, and a pair
+cut off by a time limit resumes from its checkpoint in --runs-dir (same config only).
 """
 
 import argparse
@@ -20,7 +21,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from experiments.mujoco_1m import (final_returns, fmt, mean_curve, mean_se, merge_files, train_fresh,
+from experiments.mujoco_1m import (final_returns, fmt, mean_curve, mean_se, merge_files, train_or_resume,
                                    write_record, write_section)
 
 HERE = Path(__file__).parent
@@ -80,7 +81,7 @@ def run_pair(pair: str, algo: str, args) -> dict:
     tag = variant(args.freeze_embeddings, args.max_action_std)
     out = Path(args.runs_dir) / f"{pair}-{algo}{tag.replace('+', '-')}"
     t0 = time.perf_counter()
-    summary, records = train_fresh(config, out)
+    summary, records = train_or_resume(config, out)
     switch = summary["transfer"]["switch_step"]
     task1 = [r for r in records if r["step"] <= switch]
     task2 = [dict(r, step=r["step"] - switch) for r in records if r["step"] > switch]
@@ -94,6 +95,7 @@ def run_pair(pair: str, algo: str, args) -> dict:
         "curve": {"step": [r["step"] for r in records], "return_per_seed":
                   [[r["episode_return_per_seed"][s] for r in records] for s in range(args.seeds)]},
         "wall_s": round(time.perf_counter() - t0, 1), "sps_train": summary["sps_train"],
+        "resumed_from_step": summary["resumed_from_step"],
     }
 
 

@@ -233,3 +233,32 @@ def test_transfer_cli_rejects_a_negative_std_cap_before_any_compile(capsys):
 
     assert main(["--pairs", "cartpole", "--algos", "ppo", "--max-action-std", "-1", "--out", "/nonexistent/t.json"]) == 2
     assert "max_action_std must be >= 0" in capsys.readouterr().err
+
+
+def test_experiment_runs_resume_a_cut_off_run_of_the_same_config_and_redo_any_other(tmp_path, monkeypatch):
+    """A time limit's SIGTERM leaves a checkpoint; the next call of the same pair continues
+    from it (what a GPU call that ran out of time needs), a changed config starts afresh."""
+    import signal
+    from dataclasses import replace
+
+    import pytest
+
+    from experiments.mujoco_1m import resumable, train_or_resume
+    from o2v_jax import run
+    from o2v_jax.presets import preset
+
+    config = replace(preset("point_goals", accelerator=False), algo="ppo", num_envs=8, unroll_length=8,
+                     num_minibatches=2, num_epochs=1, total_steps=8 * 8 * 2 * 3, iterations_per_chunk=2,
+                     hidden=(8,), critic_hidden=(8,))
+    out = tmp_path / "point_goals-ppo"
+    with monkeypatch.context() as m:  # as if SIGTERM had arrived during the first chunk
+        m.setattr(run._StopFlag, "__init__", lambda self: setattr(self, "signum", signal.SIGTERM))
+        with pytest.raises(run.RunInterrupted):
+            train_or_resume(config, out)
+    assert resumable(config, out) and not resumable(replace(config, num_epochs=2), out)
+    summary, records = train_or_resume(config, out)
+    assert summary["resumed_from_step"] == 128 and [r["step"] for r in records] == [128, 256, 384]
+    other = replace(config, num_epochs=2)
+    summary, records = train_or_resume(other, out)  # not this run's config: redone from scratch
+    assert summary["resumed_from_step"] == 0 and [r["step"] for r in records] == [128, 256, 384]
+    assert not resumable(config, tmp_path / "nothing-here")
