@@ -91,6 +91,15 @@ class TrainConfig:
     """Bootstrap at time limits (True) or treat them as terminal like the authors (False)."""
     normalize_observations: bool = True
     """Running mean/std normalisation of observations inside the loop."""
+    obs_clip: float = 10.0
+    """Clip normalised observations to +-obs_clip; 0: no clip (Brax's normaliser has none)."""
+    normalizer_first: bool = False
+    """Update the observation normaliser with the rollout before the update, whose losses then
+    normalise with the new statistics (Brax PPO); False: after the update, so the update sees
+    the statistics the rollout acted with."""
+    refresh_resets: bool = True
+    """After every chunk, give the envs fresh initial states for their next resets; False keeps
+    each env's first reset state for the whole run, as Brax's AutoResetWrapper does."""
     normalize_advantages: bool = True
     """Standardise each advantage over the whole batch (authors' choice)."""
     gae_horizon: int = 0
@@ -231,6 +240,8 @@ def validate(config: TrainConfig) -> None:
         raise ConfigError(f"unknown update_carry {config.update_carry!r}; valid: {', '.join(UPDATE_CARRIES)}")
     if config.update_mode not in UPDATE_MODES:
         raise ConfigError(f"unknown update_mode {config.update_mode!r}; valid: {', '.join(UPDATE_MODES)}")
+    if not config.obs_clip >= 0:
+        raise ConfigError(f"obs_clip must be >= 0 (0: no clip), got {config.obs_clip}")
     if not config.adam_eps > 0:
         raise ConfigError(f"adam_eps must be > 0, got {config.adam_eps}")
     if config.max_action_std < 0:

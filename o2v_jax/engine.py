@@ -146,7 +146,10 @@ class Trainer:
     def refresh_resets(self, state: TrainState, fresh_env_state) -> TrainState:
         """Finished envs restart from `fresh_env_state` (= `env.reset(reset_key(state))`) from
         now on; envs mid-episode are untouched. Done between chunks, not inside them: an MJX
-        reset compiles much of a step's physics (9-25% of an ant chunk's CPU compile)."""
+        reset compiles much of a step's physics (9-25% of an ant chunk's CPU compile).
+        With config.refresh_resets False, a no-op: each env keeps its first reset state."""
+        if not self.config.refresh_resets:
+            return state
         return state.replace(env_state=self.env.with_initial_states(state.env_state, fresh_env_state),
                              key=jax.random.split(state.key)[1])
 
@@ -154,7 +157,8 @@ class Trainer:
         return self.refresh_resets(state, self.env.reset(self.reset_key(state)))
 
     def normalize(self, stats, obs):
-        return normalizer.normalize(stats, obs) if self.config.normalize_observations else obs
+        cfg = self.config
+        return normalizer.normalize(stats, obs, clip=cfg.obs_clip) if cfg.normalize_observations else obs
 
     # ---- rollout --------------------------------------------------------------------------
     def env_step(self, params, obs_stats, carry: RolloutCarry, key):
@@ -316,10 +320,10 @@ class Trainer:
         key, k_roll, k_update = jax.random.split(state.key, 3)
         carry, traj, finished = self.rollout(state, k_roll)
 
-        batch = self.make_batch(state, traj)
+        obs_stats = normalizer.update(state.obs_stats, traj.obs) if cfg.normalize_observations else state.obs_stats
+        batch = self.make_batch(state.replace(obs_stats=obs_stats) if cfg.normalizer_first else state, traj)
         params, opt_state, metrics = self.update(state.params, state.opt_state, batch, hp, k_update)
 
-        obs_stats = normalizer.update(state.obs_stats, traj.obs) if cfg.normalize_observations else state.obs_stats
         metrics.update(self.agent.rollout_metrics(traj.extras))
         metrics.update(finished)
         metrics["reward_mean"] = jnp.mean(traj.reward)

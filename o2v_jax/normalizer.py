@@ -37,6 +37,8 @@ def update(stats: RunningStats, batch: jax.Array) -> RunningStats:
 
 
 def normalize(stats: RunningStats, obs: jax.Array, clip: float = 10.0, eps: float = 1e-6) -> jax.Array:
+    """(obs - mean) / std, clipped to +-clip (clip 0: unclipped)."""
     # Before any data the count is 0: pass observations through unchanged rather than divide by 0.
     std = jnp.where(stats.count > 0, stats.std, 1.0)
-    return jnp.clip((obs - stats.mean) / (std + eps), -clip, clip)
+    normalized = (obs - stats.mean) / (std + eps)
+    return jnp.clip(normalized, -clip, clip) if clip > 0 else normalized

@@ -74,10 +74,11 @@ def brax_ppo(env: str, algo: str = "ppo") -> TrainConfig:
     (Brax's) sizes and hyperparameters.
     Like Brax: GAE targets are recomputed with the current value net in every minibatch step
     (recompute_advantages), the policy advantage is r_t + gamma G_{t+1} - V_t (advantage=
-    "brax"), not GAE's G_t - V_t, and Adam's eps is optax's 1e-8 (adam_eps). Left different:
-    Brax masks time-limit steps out of the loss and updates the observation normaliser before
-    the update; here time limits bootstrap from the true final observation and the normaliser
-    is updated after it.
+    "brax"), not GAE's G_t - V_t, Adam's eps is optax's 1e-8 (adam_eps), the normaliser is
+    updated before the update (normalizer_first) and does not clip (obs_clip 0), and every env
+    restarts from its first reset state all run (refresh_resets off). Left different: Brax
+    zeroes the advantage at time-limit steps; here they bootstrap from the true final
+    observation.
     `algo` another baseline (dac, ppoc, ahp): the same networks, sizes and optimiser; the
     recompute only where its values can be recomputed, Brax's advantage only for flat PPO."""
     from o2v_jax.agents import VALUE_RECOMPUTING
@@ -87,7 +88,7 @@ def brax_ppo(env: str, algo: str = "ppo") -> TrainConfig:
                    critic_activation="swish", squash_actions=True, state_dependent_std=True,
                    kernel_init="lecun_uniform", gae_horizon=_BRAX_GAE_HORIZON.get(env, 5),
                    recompute_advantages=algo in VALUE_RECOMPUTING, advantage="brax" if algo == "ppo" else "gae",
-                   adam_eps=1e-8)
+                   adam_eps=1e-8, normalizer_first=True, obs_clip=0.0, refresh_resets=False)
 
 
 def preset(env: str, accelerator: bool) -> TrainConfig:

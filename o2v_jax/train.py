@@ -17,7 +17,7 @@ _CONFIG_FLAGS = {
     "total_steps": int, "num_envs": int, "unroll_length": int, "num_epochs": int, "num_minibatches": int,
     "episode_length": int, "action_repeat": int, "num_options": int, "embed_dim": int, "num_heads": int,
     "ff_dim": int, "dropout": float, "iterations_per_chunk": int, "seed": int, "num_seeds": int,
-    "gae_horizon": int, "max_action_std": float,
+    "gae_horizon": int, "max_action_std": float, "obs_clip": float,
 }
 _HPARAM_FLAGS = {
     "lr": "learning_rate", "clip_eps": "clip_eps", "discount": "discount", "gae_lambda": "gae_lambda",
@@ -59,6 +59,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--advantage", choices=ADVANTAGES, default=None,
                    help="ppo's policy advantage: GAE's G_t - V_t, or Brax PPO's r_t + gamma G_{t+1} - V_t "
                         "(default: brax for --preset brax, else gae)")
+    p.add_argument("--normalizer-first", action=argparse.BooleanOptionalAction, default=None,
+                   help="update the observation normaliser before the update, as Brax PPO does "
+                        "(default: on for --preset brax, else after)")
+    p.add_argument("--refresh-resets", action=argparse.BooleanOptionalAction, default=None,
+                   help="fresh initial states for the envs after every chunk (default: on; off for --preset "
+                        "brax, whose AutoResetWrapper keeps each env's first)")
     p.add_argument("--no-progress", action="store_true", help="plain log lines instead of a progress bar")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
                    help="persistent XLA compilation cache, so a rerun or a resume of the same configuration "
@@ -136,6 +142,9 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
         changes["recompute_advantages"] = args.recompute_advantages
     if args.advantage is not None:
         changes["advantage"] = args.advantage
+    for field in ("normalizer_first", "refresh_resets"):
+        if getattr(args, field) is not None:
+            changes[field] = getattr(args, field)
     if args.transfer is not None:
         from o2v_jax.envs.dmc import TRANSFER_PAIRS
 

@@ -173,6 +173,16 @@ def test_brax_preset_is_brax_ppo_on_ant():
         config_from_args(build_parser().parse_args(["--algo", "o2v", "--advantage", "brax"]), False)
     off = config_from_args(build_parser().parse_args(["--preset", "brax", "--no-recompute-advantages"]), False)
     assert not off.recompute_advantages
+    # Brax's normaliser (updated before the update, no clip) and its fixed reset states...
+    assert config.normalizer_first and config.obs_clip == 0.0 and not config.refresh_resets
+    default = config_from_args(build_parser().parse_args(["--env", "ant"]), False)
+    assert not default.normalizer_first and default.obs_clip == 10.0 and default.refresh_resets
+    # ... each undone or set by its own flag.
+    undone = config_from_args(build_parser().parse_args(
+        ["--preset", "brax", "--no-normalizer-first", "--obs-clip", "5", "--refresh-resets"]), False)
+    assert not undone.normalizer_first and undone.obs_clip == 5.0 and undone.refresh_resets
+    with pytest.raises(ConfigError, match="obs_clip must be >= 0"):
+        config_from_args(build_parser().parse_args(["--obs-clip", "-1"]), False)
     with pytest.raises(ConfigError, match="preset gpu"):
         config_from_args(build_parser().parse_args(["--preset", "brax", "--algo", "o2v"]), False)
 

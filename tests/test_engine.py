@@ -266,3 +266,38 @@ def test_tree_and_flat_update_carries_give_the_same_update():
     np.testing.assert_allclose(m_flat["loss"], m_tree["loss"], rtol=1e-4)
     moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), p_tree, state.params)
     assert moved["params"]["decoder_0"]["kernel"] > 1e-3  # the update did something to compare
+
+
+def test_normalizer_first_updates_with_statistics_that_include_the_rollout():
+    """normalizer_first (Brax PPO): the update's inputs are normalised with the statistics
+    after this rollout was added; the default normalises with those the rollout acted with.
+    Both end the iteration with the same statistics."""
+    from o2v_jax import normalizer
+
+    config = replace(TINY, algo="ppo", hidden=(8,), critic_hidden=(8,))
+    first, after = make_train(replace(config, normalizer_first=True)), make_train(config)
+    state = jax.jit(first.init)(jax.random.PRNGKey(4))
+    # A state past its first iteration, so the statistics before and after a rollout differ
+    # (at count 0 the normaliser passes observations through).
+    state, _ = jax.jit(after.iteration)(state)
+    new_first, _ = jax.jit(first.iteration)(state)
+    new_after, _ = jax.jit(after.iteration)(state)
+    np.testing.assert_allclose(new_first.obs_stats.mean, new_after.obs_stats.mean, rtol=1e-6)
+
+    # By hand: the same rollout, statistics updated with it, then the batch and the update.
+    _, k_roll, k_update = jax.random.split(state.key, 3)
+    _, traj, _ = first.rollout(state, k_roll)
+    stats = normalizer.update(state.obs_stats, traj.obs)
+    batch = first.make_batch(state.replace(obs_stats=stats), traj)
+    params, _, _ = first.update(state.params, state.opt_state, batch, state.hparams, k_update)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), new_first.params, params)
+    gap = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(new_first.params),
+                                                              jax.tree.leaves(new_after.params)))
+    assert gap > 1e-6
+
+
+def test_refresh_resets_off_keeps_every_envs_first_initial_state():
+    trainer = make_train(replace(TINY, refresh_resets=False))
+    state, _ = jax.jit(trainer.train_chunk)(jax.jit(trainer.init)(jax.random.PRNGKey(6)))
+    new = jax.jit(trainer.refresh)(state)
+    jax.tree.map(np.testing.assert_array_equal, new, state)

@@ -22,3 +22,18 @@ def test_normalize_identity_before_data_and_clips():
     np.testing.assert_allclose(normalizer.normalize(stats, x), x, rtol=1e-5)
     stats = normalizer.update(stats, jnp.array([[0.0, 0.0], [2.0, 2.0]]))  # mean 1, std 1
     np.testing.assert_allclose(normalizer.normalize(stats, jnp.array([[3.0, 100.0]])), [[2.0, 10.0]], rtol=1e-4)
+
+
+def test_normalize_without_clip_and_the_engine_passes_config_obs_clip():
+    from dataclasses import replace
+
+    from o2v_jax.config import TrainConfig
+    from o2v_jax.engine import make_train
+
+    stats = normalizer.update(normalizer.RunningStats.create(2), jnp.array([[0.0, 0.0], [2.0, 2.0]]))  # mean 1, std 1
+    x = jnp.array([[3.0, 100.0]])
+    np.testing.assert_allclose(normalizer.normalize(stats, x, clip=0.0), [[2.0, 99.0]], rtol=1e-4)
+    np.testing.assert_allclose(normalizer.normalize(stats, x, clip=5.0), [[2.0, 5.0]], rtol=1e-4)
+    base = TrainConfig(env="point_goals", num_envs=4, unroll_length=4, num_minibatches=1, total_steps=16)
+    np.testing.assert_allclose(make_train(base).normalize(stats, x), [[2.0, 10.0]], rtol=1e-4)  # default 10
+    np.testing.assert_allclose(make_train(replace(base, obs_clip=0.0)).normalize(stats, x), [[2.0, 99.0]], rtol=1e-4)
