@@ -147,3 +147,64 @@ def test_o2v_recomputes_its_option_values():
         np.testing.assert_allclose(again[name], extras[name], rtol=1e-5, atol=1e-6)
     state, metrics = jax.jit(trainer.train_chunk)(state)
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params))
+
+
+def test_brax_preset_ppo_loss_and_gradients_are_brax_compute_ppo_loss():
+    """The whole update loss of `--preset brax` (networks, tanh-normal log-probs, clipped ratio,
+    Brax's advantage standardised per minibatch, value loss against the lambda-returns)
+    against Brax's own `compute_ppo_loss` on Brax's own networks holding our weights, at
+    parameters moved away from the acting ones so that clipping is active. Entropy is off in
+    both: each draws its own sample for its one-sample estimate."""
+    import flax.linen as nn
+    from brax.training import types
+    from brax.training.agents.ppo import losses as brax_losses
+    from brax.training.agents.ppo import networks as brax_networks
+
+    config = replace(PPO, hidden=(16, 16), critic_hidden=(16, 16), actor_activation="swish",
+                     critic_activation="swish", squash_actions=True, state_dependent_std=True,
+                     kernel_init="lecun_uniform", advantage="brax")
+    config = replace(config, hparams=replace(config.hparams, action_entropy_coef=0.0, clip_eps=0.3,
+                                             reward_scaling=1.0, value_coef=0.5))
+    trainer = make_train(config)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    _, traj, _ = jax.jit(trainer.rollout)(state, jax.random.PRNGKey(1))
+    batch = jax.jit(trainer.make_batch)(state, traj)  # [S=8 segments, h=4 steps]; statistics at count 0: identity
+    assert float(jnp.max(batch.episode_end)) == 0.0
+    hp = state.hparams
+    moved = jax.tree.map(lambda p: p + 0.15 * jax.random.normal(jax.random.PRNGKey(7), p.shape), state.params)
+
+    brax_net = brax_networks.make_ppo_networks(
+        4, 2, preprocess_observations_fn=types.identity_observation_preprocessor, policy_hidden_layer_sizes=(16, 16),
+        value_hidden_layer_sizes=(16, 16), activation=nn.swish)
+
+    def to_brax(params):
+        ours = params["params"]
+        mlp = lambda m: {"params": {"hidden_0": m["hidden_0"], "hidden_1": m["hidden_1"], "hidden_2": m["out"]}}
+        return brax_losses.PPONetworkParams(policy=mlp(ours["policy"]), value=mlp(ours["value"]))
+
+    acting_logits = trainer.agent.network.apply(state.params, batch.obs)[0]
+    data = types.Transition(
+        observation=batch.obs, action=jnp.tanh(batch.extras["raw_action"]), reward=batch.reward,
+        discount=1.0 - batch.termination, next_observation=batch.next_obs,
+        extras={"state_extras": {"truncation": jnp.zeros_like(batch.reward)},
+                "policy_extras": {"raw_action": batch.extras["raw_action"], "log_prob": batch.extras["action_logp"],
+                                  "distribution_params": acting_logits}})
+
+    def brax_loss(params):
+        return brax_losses.compute_ppo_loss(
+            to_brax(params), None, data, jax.random.PRNGKey(2), brax_net, entropy_cost=0.0,
+            discounting=float(hp.discount), reward_scaling=1.0, gae_lambda=float(hp.gae_lambda),
+            clipping_epsilon=0.3, normalize_advantage=True)[0]
+
+    def our_loss(params):
+        terms, _ = trainer.agent.loss_terms(params, trainer.as_minibatch(params, batch, hp), hp, jax.random.PRNGKey(2))
+        return terms["ppo"]
+
+    ratio = jnp.exp(trainer.agent.head.log_prob(trainer.agent.network.apply(moved, batch.obs)[0],
+                                                  batch.extras["raw_action"]) - batch.extras["action_logp"])
+    assert float(jnp.mean(jnp.abs(ratio - 1.0) > 0.3)) > 0.05  # clipping is exercised
+    ours_fn, brax_fn = jax.jit(jax.value_and_grad(our_loss)), jax.jit(jax.value_and_grad(brax_loss))
+    for params in (state.params, moved):
+        (our_value, ours), (brax_value, theirs) = ours_fn(params), brax_fn(params)
+        np.testing.assert_allclose(our_value, brax_value, rtol=1e-5, atol=1e-6)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), ours, theirs)
