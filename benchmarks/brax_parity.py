@@ -246,17 +246,30 @@ def write_report(record: dict, out: Path) -> None:
     except ImportError:
         print("matplotlib missing: no plot (pip install -e '.[bench]')", file=sys.stderr)
         return
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for who, color in (("ours", "tab:blue"), ("brax", "tab:orange")):
-        for i, r in enumerate(record["results"][who].values()):
-            ax.plot([p["step"] for p in r["curve"]], [p["eval_return"] for p in r["curve"]], color=color,
-                    alpha=0.8, label=f"{who} PPO" if i == 0 else None)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("eval return")
-    ax.set_title(f"{record['env']} on {record['device']}")
-    ax.legend()
+    # Beside the returns, the training diagnostics both trainers logged (older runs have none).
+    logged = lambda name: any(name in p.get("train", {}) for rs in record["results"].values() for r in rs.values()
+                              for p in r["curve"])
+    panels = [("eval_return", "eval return")] + [(n, label) for n, label in DIAGNOSTIC_PANELS if logged(n)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
+    for ax, (name, label) in zip(axes.flat, panels):
+        for who, color in (("ours", "tab:blue"), ("brax", "tab:orange")):
+            for i, r in enumerate(record["results"][who].values()):
+                points = [(p["step"], p[name] if name == "eval_return" else p.get("train", {}).get(name))
+                          for p in r["curve"]]
+                points = [(x, y) for x, y in points if y is not None]
+                if points:
+                    ax.plot(*zip(*points), color=color, alpha=0.8, label=f"{who} PPO" if i == 0 else None)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(label)
+        ax.legend()
+    axes.flat[0].set_title(f"{record['env']} on {record['device']}")
     fig.tight_layout()
     fig.savefig(out.with_suffix(".png"), dpi=120)
+
+
+# Training diagnostics drawn beside the eval returns when the file has them.
+DIAGNOSTIC_PANELS = (("action_std", "policy std (pre-tanh), training batch"),
+                     ("action_entropy", "policy entropy estimate"))
 
 
 def versions() -> dict:
