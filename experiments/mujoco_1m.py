@@ -125,6 +125,12 @@ def train_or_resume(config, out: Path, **options) -> tuple[dict, list[dict]]:
     return summary, records
 
 
+def cut_off(key: str, err) -> int:
+    """A pair stopped by SIGINT/SIGTERM (a time limit): say how to go on, exit 128 + signal."""
+    print(f"{key}: {err}. The same command resumes it (pairs before it are saved).", file=sys.stderr, flush=True)
+    return err.exit_code
+
+
 def run_dir(runs_dir, task: str, algo: str) -> Path:
     """Where a pair's run lives (its checkpoints and metrics; --re-eval reads it back)."""
     return Path(runs_dir) / f"{task}-{algo}"
@@ -383,6 +389,8 @@ def main(argv=None) -> int:
         save(record, out)
         report(record, readme, plots)
         return 0
+    from o2v_jax.run import RunInterrupted
+
     device = jax.devices()[0].device_kind
     for task in args.tasks:
         for algo in args.algos:
@@ -391,7 +399,10 @@ def main(argv=None) -> int:
             if old and old["device"] == device and old["seeds"] == args.seeds and old["steps"] >= args.steps:
                 print(f"{key}: already in {out}, skipped", flush=True)
                 continue
-            r = run_pair(task, algo, args, Path(args.runs_dir))
+            try:
+                r = run_pair(task, algo, args, Path(args.runs_dir))
+            except RunInterrupted as err:
+                return cut_off(key, err)
             record["pairs"][key] = r
             s = mean_se(r["final_return"])
             print(f"{key}: final {fmt(s['mean'])} ± {fmt(s['se'])} (n={s['n']}), eval "

@@ -21,8 +21,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from experiments.mujoco_1m import (final_returns, fmt, mean_curve, mean_se, merge_files, train_or_resume,
-                                   write_record, write_section)
+from experiments.mujoco_1m import (cut_off, final_returns, fmt, mean_curve, mean_se, merge_files,
+                                   train_or_resume, write_record, write_section)
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "transfer.json"
@@ -204,6 +204,8 @@ def main(argv=None) -> int:
         except ConfigError as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
+        from o2v_jax.run import RunInterrupted
+
         device = jax.devices()[0].device_kind
         for pair in args.pairs:
             for algo in args.algos:
@@ -213,7 +215,10 @@ def main(argv=None) -> int:
                         and old.get("num_envs", args.num_envs) == args.num_envs):
                     print(f"{key}: already in {out}, skipped", flush=True)
                     continue
-                r = run_pair(pair, algo, args)
+                try:
+                    r = run_pair(pair, algo, args)
+                except RunInterrupted as err:
+                    return cut_off(key, err)
                 record["pairs"][key] = r
                 save(record, out)
                 s1, s2 = mean_se(r["task1_return"]), mean_se(r["task2_return"])

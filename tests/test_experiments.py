@@ -262,3 +262,24 @@ def test_experiment_runs_resume_a_cut_off_run_of_the_same_config_and_redo_any_ot
     summary, records = train_or_resume(other, out)  # not this run's config: redone from scratch
     assert summary["resumed_from_step"] == 0 and [r["step"] for r in records] == [128, 256, 384]
     assert not resumable(config, tmp_path / "nothing-here")
+
+
+@pytest.mark.parametrize("script", ["mujoco_1m", "transfer"])
+def test_a_pair_cut_off_by_a_signal_exits_128_plus_signal_and_says_the_command_resumes(script, tmp_path,
+                                                                                        monkeypatch, capsys):
+    import importlib
+    import signal
+
+    from o2v_jax.run import RunInterrupted
+
+    module = importlib.import_module(f"experiments.{script}")
+
+    def interrupted(*args, **kwargs):
+        raise RunInterrupted(signal.SIGTERM, 4096, tmp_path / "run")
+
+    monkeypatch.setattr(module, "run_pair", interrupted)
+    argv = ["--tasks", "hopper"] if script == "mujoco_1m" else ["--pairs", "cartpole"]
+    assert module.main(argv + ["--algos", "ppo", "--seeds", "1", "--out", str(tmp_path / "r.json")]) == 128 + 15
+    err = capsys.readouterr().err
+    assert "SIGTERM at step 4,096: checkpoint written" in err and "The same command resumes it" in err
+    assert not (tmp_path / "r.json").exists()
