@@ -11,8 +11,8 @@ One process per call; each (task, algo) pair trains all its seeds in one jitted,
 experiments/results/mujoco_1m.json after every pair, so a call cut off by a time limit keeps
 what it finished and the next call continues (pairs already there with the same protocol and
 device are skipped; the pair that was cut off resumes from the checkpoint its SIGTERM wrote in
---runs-dir, if that is still there and holds the same config). The report (experiments/README.md section between the RESULTS markers,
-and PNG learning curves) is rebuilt from the JSON.
+--runs-dir, if that is still there and holds the same config). The report (experiments/README.md
+section between the RESULTS markers, and PNG learning curves) is rebuilt from the JSON.
 
 Final return (per seed): the mean return of the training episodes that finished in the last
 10% of the steps. The authors averaged their last 20 episodes; with hundreds of parallel envs
@@ -99,13 +99,13 @@ def resumable(config, out: Path) -> bool:
     writes it, and at least one checkpoint) that can be continued instead of redone."""
     from o2v_jax import checkpoint
     from o2v_jax.config import to_dict
+    from o2v_jax.run import written_config
 
     try:
         earlier = checkpoint.load_config(out)
     except checkpoint.CheckpointError:
         return False
-    resolved = replace(config, iterations_per_chunk=config.chunk_iterations)
-    return to_dict(earlier) == to_dict(resolved) and bool(checkpoint.available_steps(out))
+    return to_dict(earlier) == to_dict(written_config(config)) and bool(checkpoint.available_steps(out))
 
 
 def train_or_resume(config, out: Path, **options) -> tuple[dict, list[dict]]:

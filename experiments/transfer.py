@@ -102,8 +102,7 @@ def run_pair(pair: str, algo: str, args) -> dict:
 def summarize(pairs: dict) -> dict:
     out = {}
     for r in pairs.values():
-        key = row_key(r["pair"], r["algo"], r["freeze_embeddings"], r.get("max_action_std", 0.0),
-                      r["device"]).split("/", 1)[1]
+        key = r["algo"] + variant(r["freeze_embeddings"], r.get("max_action_std", 0.0)) + device_tag(r["device"])
         out.setdefault(r["pair"], {})[key] = {"task1": mean_se(r["task1_return"])["mean"],
                                               "task2": mean_se(r["task2_return"])["mean"],
                                               "task2_se": mean_se(r["task2_return"])["se"], "n": r["seeds"],

@@ -245,6 +245,12 @@ class _HostSteps:
         return self._switch(state, self._reset(self._reset_keys(state)))
 
 
+def written_config(config: TrainConfig) -> TrainConfig:
+    """The config as a run writes it to config.json: with the chunk size resolved, so a resume
+    with more total_steps keeps it."""
+    return replace(config, iterations_per_chunk=config.chunk_iterations)
+
+
 def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions = RunOptions()) -> dict:
     """Run `config` to completion (or from the last checkpoint, with options.resume)."""
     from o2v_jax.engine import make_train
@@ -273,10 +279,8 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
         out.mkdir(parents=True, exist_ok=True)
         if checkpoint.available_steps(out):
             raise ConfigError(f"{str(out)!r} already holds checkpoints: pass --resume {out} or another --out")
-        # The chunk size is written resolved, so a resume with more total_steps keeps it.
-        resolved = replace(config, iterations_per_chunk=config.chunk_iterations)
         if main:
-            (out / "config.json").write_text(json.dumps(to_dict(resolved), indent=2))
+            (out / "config.json").write_text(json.dumps(to_dict(written_config(config)), indent=2))
         say(describe(config, num_devices))
         state = host_steps.init(keys)
         jax.block_until_ready(state)
