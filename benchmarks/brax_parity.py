@@ -155,8 +155,7 @@ def train_ours(config, eval_envs: int, seed: int) -> dict:
     for c in range(config.num_chunks):
         t = time.perf_counter()
         state, metrics = chunk(state)
-        if config.refresh_resets:
-            state = refresh(state, reset(trainer.reset_key(state)))
+        state = refresh(state, reset(trainer.reset_key(state)))
         jax.block_until_ready((state, metrics))
         sps.append(steps_per_chunk / (time.perf_counter() - t))
         curve.append(dict(evaluate((c + 1) * steps_per_chunk), train=training_diagnostics(metrics)))

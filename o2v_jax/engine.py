@@ -147,7 +147,8 @@ class Trainer:
         """Finished envs restart from `fresh_env_state` (= `env.reset(reset_key(state))`) from
         now on; envs mid-episode are untouched. Done between chunks, not inside them: an MJX
         reset compiles much of a step's physics (9-25% of an ant chunk's CPU compile).
-        With config.refresh_resets False, a no-op: each env keeps its first reset state."""
+        With config.refresh_resets False, a no-op: each env keeps its first reset state (the
+        hosts still pass a fresh reset, one batched reset per chunk, so they need no branch)."""
         if not self.config.refresh_resets:
             return state
         return state.replace(env_state=self.env.with_initial_states(state.env_state, fresh_env_state),

@@ -224,7 +224,6 @@ class _HostSteps:
     switch, so the physics' reset compiles once per task (and never inside the chunk)."""
 
     def __init__(self, trainer, shardings, mesh):
-        self._refreshes = trainer.config.refresh_resets
         replicated = sharding.replicated(mesh)
         self._env_keys = jax.jit(jax.vmap(trainer.env_key), out_shardings=replicated)
         self._reset_keys = jax.jit(jax.vmap(trainer.reset_key), out_shardings=replicated)
@@ -237,8 +236,6 @@ class _HostSteps:
         return self._init(keys, self._reset(self._env_keys(keys)))
 
     def refresh(self, state):
-        if not self._refreshes:  # config.refresh_resets=False: the first reset states stay
-            return state
         return self._refresh(state, self._reset(self._reset_keys(state)))
 
     def switch_task(self, state):
