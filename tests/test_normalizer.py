@@ -37,3 +37,23 @@ def test_normalize_without_clip_and_the_engine_passes_config_obs_clip():
     base = TrainConfig(env="point_goals", num_envs=4, unroll_length=4, num_minibatches=1, total_steps=16)
     np.testing.assert_allclose(make_train(base).normalize(stats, x), [[2.0, 10.0]], rtol=1e-4)  # default 10
     np.testing.assert_allclose(make_train(replace(base, obs_clip=0.0)).normalize(stats, x), [[2.0, 99.0]], rtol=1e-4)
+
+
+def test_running_stats_and_unclipped_normalize_match_brax_running_statistics():
+    """Against Brax's own normaliser (what Brax PPO trains with): the same batches give the
+    same mean, std and normalised observations once unclipped (Brax clips none)."""
+    from brax.training.acme import running_statistics, specs
+
+    rng = np.random.default_rng(1)
+    ours = normalizer.RunningStats.create(3)
+    theirs = running_statistics.init_state(specs.Array((3,), np.dtype("float32")))
+    probe = jnp.asarray(rng.normal(size=(4, 3)) * 5.0, jnp.float32)
+    np.testing.assert_allclose(normalizer.normalize(ours, probe, clip=0.0),
+                               running_statistics.normalize(probe, theirs), rtol=1e-5)  # before any data
+    for n, scale in ((64, 1.0), (128, 30.0), (16, 0.01)):
+        batch = jnp.asarray(rng.normal(loc=[2.0, -1.0, 0.5], scale=scale, size=(n, 3)), jnp.float32)
+        ours, theirs = normalizer.update(ours, batch), running_statistics.update(theirs, batch)
+        np.testing.assert_allclose(ours.mean, theirs.mean, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(ours.std, theirs.std, rtol=1e-5)
+        np.testing.assert_allclose(normalizer.normalize(ours, probe, clip=0.0),
+                                   running_statistics.normalize(probe, theirs), rtol=1e-4, atol=1e-5)
