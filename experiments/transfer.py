@@ -103,7 +103,7 @@ def summarize(pairs: dict) -> dict:
     out = {}
     for r in pairs.values():
         key = r["algo"] + variant(r["freeze_embeddings"], r.get("max_action_std", 0.0)) + device_tag(r["device"])
-        out.setdefault(r["pair"], {})[key] = {"task1": mean_se(r["task1_return"])["mean"],
+        out.setdefault(r["pair"], {})[key] = {"algo": r["algo"], "task1": mean_se(r["task1_return"])["mean"],
                                               "task2": mean_se(r["task2_return"])["mean"],
                                               "task2_se": mean_se(r["task2_return"])["se"], "n": r["seeds"],
                                               "num_envs": r.get("num_envs"), "device": r["device"]}
@@ -121,7 +121,8 @@ def report(record: dict) -> str:
              "| pair | algo | here | device | authors |", "|---|---|---|---|---|"]
     for pair, algos in record.get("summary", {}).items():
         for algo, s in algos.items():
-            a = AUTHORS.get(pair, {}).get(algo.split("+")[0].split("@")[0])
+            # Files summarised before the summary named its algo: the key starts with it.
+            a = AUTHORS.get(pair, {}).get(s.get("algo", algo.split("+")[0].split("@")[0]))
             envs = f", {s['num_envs']} envs" if s.get("num_envs") else ""
             lines.append(f"| {pair} | {algo} | {fmt(s['task1'])} -> {fmt(s['task2'])} ± {fmt(s['task2_se'])} "
                          f"(n={s['n']}{envs}) | {s.get('device', '')} | {'' if a is None else f'{a[0]} -> {a[1]}'} |")

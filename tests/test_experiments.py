@@ -184,6 +184,7 @@ def test_transfer_summary_and_report_table():
     assert summary["cartpole"]["o2v+frozen"]["n"] == 1
     assert summary["cartpole"]["o2v+std1"]["task2"] == 600.0  # a capped-std run is its own row
     assert summary["fish"]["dac@gpu"]["task1"] == 650.0 and summary["fish"]["dac"]["task1"] == 500.0
+    assert summary["cartpole"]["o2v+std1"]["algo"] == "o2v"  # the authors' column is looked up by it
     table = report({"device": "cpu", "summary": summary})
     assert "| cartpole | o2v | 850.0 -> 200.0 ± 100.0 (n=2) | cpu | 857.9 -> 966.2 |" in table
     assert "| cartpole | o2v+frozen | 850.0 -> 50.0 ± — (n=1) | cpu |" in table
@@ -210,7 +211,7 @@ def test_transfer_merge_keeps_cpu_rows_beside_gpu_rows_of_the_same_pair(tmp_path
     merged = json.loads(out.read_text())
     assert set(merged["pairs"]) == {"cartpole/ppo", "cartpole/ppo@gpu"}
     assert merged["summary"]["cartpole"]["ppo"]["task2"] == 670.0
-    assert merged["summary"]["cartpole"]["ppo@gpu"] == {"task1": 1.0, "task2": 400.0, "task2_se": 0.0, "n": 10,
+    assert merged["summary"]["cartpole"]["ppo@gpu"] == {"algo": "ppo", "task1": 1.0, "task2": 400.0, "task2_se": 0.0, "n": 10,
                                                          "num_envs": 256, "device": "NVIDIA H100 80GB HBM3"}
     assert merged["device"] == "NVIDIA H100 80GB HBM3, cpu"
     assert main(["--out", str(out), "--merge", str(tmp_path / "missing.json")]) == 2
