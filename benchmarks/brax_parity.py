@@ -46,27 +46,9 @@ def our_config(args, seed: int):
 
 
 def parse_overrides(items: list[str]) -> dict:
-    """`field=value` strings -> TrainConfig changes, each value parsed as the field's type."""
-    import dataclasses
+    from o2v_jax.config import parse_overrides as parse
 
-    from o2v_jax.config import ConfigError, TrainConfig
-
-    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
-    out = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        if not sep or name not in fields or name in ("hparams", "seed"):
-            raise ConfigError(f"--ours-set takes FIELD=VALUE with a TrainConfig field, got {item!r}")
-        default = getattr(TrainConfig(), name)
-        if isinstance(default, bool):
-            if value not in ("true", "false"):
-                raise ConfigError(f"--ours-set {name} takes true or false, got {value!r}")
-            out[name] = value == "true"
-        elif isinstance(default, tuple):
-            out[name] = tuple(int(v) for v in value.split(","))
-        else:
-            out[name] = type(default)(value)
-    return out
+    return parse(items, flag="--ours-set")
 
 
 def ours_record(args) -> dict:

@@ -5,6 +5,7 @@
     python -m experiments.mujoco_1m --params-only                   # parameter counts, no training
     python -m experiments.mujoco_1m --report                        # tables + plots from the JSON
     python -m experiments.mujoco_1m --merge side.json               # add another run's --out, then report
+    python -m experiments.mujoco_1m --tasks walker2d --algos o2v --set max_action_std=1   # an ablation
 
 One process per call; each (task, algo) pair trains all its seeds in one jitted, vmapped run
 (`o2v_jax.presets.paper`), then a deterministic evaluation. Results go to
@@ -131,19 +132,34 @@ def cut_off(key: str, err) -> int:
     return err.exit_code
 
 
-def run_dir(runs_dir, task: str, algo: str) -> Path:
-    """Where a pair's run lives (its checkpoints and metrics; --re-eval reads it back)."""
-    return Path(runs_dir) / f"{task}-{algo}"
+def run_dir(runs_dir, task: str, algo: str, changes: tuple[str, ...] = ()) -> Path:
+    """Where a pair's run lives (its checkpoints and metrics; --re-eval reads it back); an
+    ablation's (`--set` changes) beside the protocol's, never in its place."""
+    return Path(runs_dir) / "-".join((task, algo) + tuple(sorted(changes)))
+
+
+def pair_key(task: str, algo: str, changes: tuple[str, ...] = ()) -> str:
+    """A pair's key in the results file: 'task/algo', and for an ablation its `--set` changes
+    after a space ('swimmer/o2v actor_activation=relu'), kept under `ablations`."""
+    return " ".join((f"{task}/{algo}",) + tuple(sorted(changes)))
+
+
+def pair_config(task: str, algo: str, args):
+    """The protocol's config for one pair, with the ablation's `--set` changes."""
+    from o2v_jax import presets
+    from o2v_jax.config import parse_overrides
+
+    config = replace(presets.paper(task, algo, args.num_envs), num_seeds=args.seeds, total_steps=args.steps)
+    return replace(config, **parse_overrides(args.set))
 
 
 def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
     import jax
 
-    from o2v_jax import presets
     from o2v_jax.evaluate import evaluate
 
-    config = replace(presets.paper(task, algo, args.num_envs), num_seeds=args.seeds, total_steps=args.steps)
-    out = run_dir(runs_dir, task, algo)
+    config = pair_config(task, algo, args)
+    out = run_dir(runs_dir, task, algo, tuple(args.set))
     t0 = time.perf_counter()
     summary, records = train_or_resume(config, out)
     finals = final_returns(records, config.steps_total, PROTOCOL["final_window"])
@@ -162,6 +178,7 @@ def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
         "params": count_params(config), "wall_s": round(time.perf_counter() - t0, 1),
         "resumed_from_step": summary["resumed_from_step"],
         "compile_s": summary["compile_s"], "sps_train": summary["sps_train"],
+        **({"set": sorted(args.set)} if args.set else {}),
     }
 
 
@@ -225,6 +242,8 @@ def merge(record: dict, side: dict) -> None:
     """Add a side file's pairs (another run's --out: a GPU call's, a second CPU job's) to
     `record`, replacing pairs of the same key, and its parameter counts (mujoco_1m's files)."""
     record["pairs"].update(side.get("pairs", {}))
+    if side.get("ablations"):
+        record.setdefault("ablations", {}).update(side["ablations"])
     for task, counts in side.get("param_counts", {}).items():
         record.setdefault("param_counts", {}).setdefault(task, {}).update(counts)
 
@@ -293,6 +312,15 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
         for task, c in counts.items():
             ratio = c["o2v"] / c["dac"] if "o2v" in c and "dac" in c else None
             lines.append(f"| {task} | " + " | ".join(f"{c.get(a, 0):,}" for a in ALGOS) + f" | {fmt(ratio, 3)} |")
+    ablations = record.get("ablations", {})
+    if ablations:
+        lines += ["", "Ablations (`--set FIELD=VALUE`: the protocol with one config change), beside the protocol's row:",
+                  "", "| ablation | final return | eval | protocol row | device |", "|---|---|---|---|---|"]
+        for key, r in ablations.items():
+            s, base = mean_se(r["final_return"]), summary.get(r["task"], {}).get(r["algo"])
+            base_cell = "" if base is None else f"{fmt(base['mean'])} ± {fmt(base['se'])} ({base['n']})"
+            lines.append(f"| {key} | {fmt(s['mean'])} ± {fmt(s['se'])} ({s['n']}) | "
+                         f"{fmt(mean_se(r['eval_return'])['mean'])} | {base_cell} | {r['device']} |")
     write_section(readme, "mujoco_1m", "\n".join(lines))
     try:
         import matplotlib
@@ -339,6 +367,9 @@ def main(argv=None) -> int:
                    help="add the pairs of side files (other runs' --out) to --out, then rebuild the report")
     p.add_argument("--re-eval", action="store_true",
                    help="recompute the deterministic eval of pairs already run, from their run directories")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="change one TrainConfig field (repeatable), e.g. max_action_std=1: an ablation, "
+                        "kept under `ablations` beside the protocol's rows")
     args = p.parse_args(argv)
     from o2v_jax.agents import AGENT_NAMES
     from o2v_jax.envs import ENV_NAMES
@@ -353,6 +384,16 @@ def main(argv=None) -> int:
     args.num_envs = protocol_num_envs(args.num_envs)
     if args.num_envs is None:
         return 2
+    from o2v_jax.config import ConfigError, validate
+
+    try:  # every pair's config, ablation changes included, before anything compiles
+        for task in args.tasks:
+            for algo in args.algos:
+                validate(pair_config(task, algo, args))
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    changes = tuple(args.set)
     out = Path(args.out)
     record = load(out)
     readme, plots = HERE / "README.md", HERE / "results"
@@ -372,12 +413,13 @@ def main(argv=None) -> int:
 
         for task in args.tasks:
             for algo in args.algos:
-                key, run = f"{task}/{algo}", run_dir(args.runs_dir, task, algo)
-                if key not in record["pairs"] or not run.exists():
+                key, run = pair_key(task, algo, changes), run_dir(args.runs_dir, task, algo, changes)
+                table = record.get("ablations", {}) if changes else record["pairs"]
+                if key not in table or not run.exists():
                     print(f"{key}: no result or no run directory {run}, skipped", flush=True)
                     continue
                 ev = evaluate(run, episodes=args.eval_episodes, deterministic=True, write=True)
-                record["pairs"][key]["eval_return"] = ev["mean_return_per_seed"]
+                table[key]["eval_return"] = ev["mean_return_per_seed"]
                 print(f"{key}: eval {fmt(mean_se(ev['mean_return_per_seed'])['mean'])}", flush=True)
         save(record, out)
         report(record, readme, plots)
@@ -392,10 +434,11 @@ def main(argv=None) -> int:
     from o2v_jax.run import RunInterrupted
 
     device = jax.devices()[0].device_kind
+    table = record.setdefault("ablations", {}) if changes else record["pairs"]
     for task in args.tasks:
         for algo in args.algos:
-            key = f"{task}/{algo}"
-            old = record["pairs"].get(key)
+            key = pair_key(task, algo, changes)
+            old = table.get(key)
             if old and old["device"] == device and old["seeds"] == args.seeds and old["steps"] >= args.steps:
                 print(f"{key}: already in {out}, skipped", flush=True)
                 continue
@@ -403,7 +446,7 @@ def main(argv=None) -> int:
                 r = run_pair(task, algo, args, Path(args.runs_dir))
             except RunInterrupted as err:
                 return cut_off(key, err)
-            record["pairs"][key] = r
+            table[key] = r
             s = mean_se(r["final_return"])
             print(f"{key}: final {fmt(s['mean'])} ± {fmt(s['se'])} (n={s['n']}), eval "
                   f"{fmt(mean_se(r['eval_return'])['mean'])}, {r['wall_s']:.0f}s ({r['sps_train']:,.0f} SPS)",

@@ -181,6 +181,31 @@ class ConfigError(ValueError):
     """A configuration that cannot run; raised before anything is compiled."""
 
 
+def parse_overrides(items: list[str], flag: str = "--set") -> dict:
+    """`field=value` strings (a script's `flag`, e.g. ablations) -> TrainConfig changes, each
+    value parsed as the field's type: true/false for bools, comma-separated ints for tuples."""
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in fields or name in ("hparams", "seed"):
+            raise ConfigError(f"{flag} takes FIELD=VALUE with a TrainConfig field, got {item!r}")
+        default = getattr(TrainConfig(), name)
+        try:
+            if isinstance(default, bool):
+                if value not in ("true", "false"):
+                    raise ValueError
+                out[name] = value == "true"
+            elif isinstance(default, tuple):
+                out[name] = tuple(int(v) for v in value.split(","))
+            else:
+                out[name] = type(default)(value)
+        except ValueError:
+            kind = "true or false" if isinstance(default, bool) else type(default).__name__
+            raise ConfigError(f"{flag} {name} takes {kind}, got {value!r}") from None
+    return out
+
+
 def validate(config: TrainConfig) -> None:
     from o2v_jax.agents import AGENT_NAMES
     from o2v_jax.envs import ENV_NAMES

@@ -114,7 +114,7 @@ def test_parity_overrides_parse_by_field_type_and_reject_unknown_fields():
     assert parse_overrides(["kernel_init=orthogonal", "state_dependent_std=false", "hidden=64,64",
                             "num_epochs=8"]) == {"kernel_init": "orthogonal", "state_dependent_std": False,
                                                  "hidden": (64, 64), "num_epochs": 8}
-    for bad in (["nope=1"], ["num_epochs"], ["state_dependent_std=yes"], ["seed=3"]):
+    for bad in (["nope=1"], ["num_epochs"], ["state_dependent_std=yes"], ["seed=3"], ["num_epochs=x"]):
         with pytest.raises(ConfigError):
             parse_overrides(bad)
 

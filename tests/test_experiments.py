@@ -112,6 +112,54 @@ def test_mujoco_1m_report_names_each_tasks_device(tmp_path):
     assert record["device"] == "NVIDIA H200, cpu"
 
 
+def test_mujoco_1m_set_runs_an_ablation_beside_the_protocol_row_not_in_its_place(tmp_path, monkeypatch):
+    """`--set FIELD=VALUE` trains the protocol's config with that change, into its own run
+    directory, and files the result under `ablations`; the protocol's row stays, and the
+    report lists the ablation beside it."""
+    from experiments import mujoco_1m
+
+    seen = {}
+
+    def fake_run_pair(task, algo, args, runs_dir):
+        seen["config"] = mujoco_1m.pair_config(task, algo, args)
+        seen["dir"] = mujoco_1m.run_dir(runs_dir, task, algo, tuple(args.set))
+        return {"task": task, "algo": algo, "seeds": args.seeds, "steps": args.steps, "device": "cpu",
+                "final_return": [30.0, 50.0], "eval_return": [60.0, 60.0], "steps_to_90pct": [None, None],
+                "params": 10, "curve": {"step": [1], "return_per_seed": [[30.0], [50.0]]}, "wall_s": 1.0,
+                "sps_train": 1.0, "set": sorted(args.set)}
+
+    protocol_row = {"task": "hopper", "algo": "o2v", "seeds": 2, "steps": 10 ** 6, "device": "cpu",
+                    "final_return": [10.0, 20.0], "eval_return": [15.0, 15.0], "steps_to_90pct": [None, None],
+                    "params": 10, "curve": {"step": [1], "return_per_seed": [[10.0], [20.0]]}}
+    out = tmp_path / "m.json"
+    out.write_text(json.dumps({"pairs": {"hopper/o2v": protocol_row}, "param_counts": {}}))
+    monkeypatch.setattr(mujoco_1m, "run_pair", fake_run_pair)
+    argv = ["--tasks", "hopper", "--algos", "o2v", "--seeds", "2", "--num-envs", "64", "--out", str(out),
+            "--runs-dir", str(tmp_path / "runs"), "--set", "max_action_std=1", "--set", "num_epochs=5"]
+    assert mujoco_1m.main(argv) == 0
+    assert seen["config"].max_action_std == 1.0 and seen["config"].num_epochs == 5
+    assert seen["config"].num_seeds == 2 and seen["config"].env == "hopper"
+    assert seen["dir"] == tmp_path / "runs" / "hopper-o2v-max_action_std=1-num_epochs=5"
+    record = json.loads(out.read_text())
+    assert record["pairs"]["hopper/o2v"]["final_return"] == [10.0, 20.0]  # the protocol's row, untouched
+    assert record["summary"]["hopper"]["o2v"]["mean"] == 15.0
+    assert list(record["ablations"]) == ["hopper/o2v max_action_std=1 num_epochs=5"]
+    table = (tmp_path / "m.md").read_text()
+    assert "| hopper/o2v max_action_std=1 num_epochs=5 | 40.0 ± 10.0 (2) | 60.0 | 15.0 ± 5.0 (2) | cpu |" in table
+
+
+@pytest.mark.parametrize("change, message", [("nope=1", "--set takes FIELD=VALUE"),
+                                              ("max_action_std=-1", "max_action_std must be >= 0"),
+                                              ("num_epochs=many", "--set num_epochs takes int")])
+def test_mujoco_1m_rejects_a_bad_ablation_change_before_any_compile(change, message, tmp_path, monkeypatch, capsys):
+    from experiments import mujoco_1m
+
+    monkeypatch.setattr(mujoco_1m, "run_pair", lambda *a: pytest.fail("must not train"))
+    argv = ["--tasks", "hopper", "--algos", "o2v", "--out", str(tmp_path / "m.json"), "--set", change]
+    assert mujoco_1m.main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
 def test_merge_adds_side_files_pairs_and_refuses_missing_files(tmp_path, capsys):
     """A GPU call's or a second job's --out merges into the results: its pairs replace those of
     the same key, the others stay, and summary and device are rebuilt."""
