@@ -42,13 +42,9 @@ def preset_config(args, seed: int):
 
 def our_config(args, seed: int):
     """The preset config with the `--ours-set` changes (ablations touch ours, never Brax's)."""
-    return replace(preset_config(args, seed), **parse_overrides(args.ours_set))
+    from o2v_jax.config import with_overrides
 
-
-def parse_overrides(items: list[str]) -> dict:
-    from o2v_jax.config import parse_overrides as parse
-
-    return parse(items, flag="--ours-set")
+    return with_overrides(preset_config(args, seed), args.ours_set, flag="--ours-set")
 
 
 def ours_record(args) -> dict:

@@ -147,10 +147,10 @@ def pair_key(task: str, algo: str, changes: tuple[str, ...] = ()) -> str:
 def pair_config(task: str, algo: str, args):
     """The protocol's config for one pair, with the ablation's `--set` changes."""
     from o2v_jax import presets
-    from o2v_jax.config import parse_overrides
+    from o2v_jax.config import with_overrides
 
     config = replace(presets.paper(task, algo, args.num_envs), num_seeds=args.seeds, total_steps=args.steps)
-    return replace(config, **parse_overrides(args.set))
+    return with_overrides(config, args.set)
 
 
 def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
@@ -368,7 +368,8 @@ def main(argv=None) -> int:
     p.add_argument("--re-eval", action="store_true",
                    help="recompute the deterministic eval of pairs already run, from their run directories")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="change one TrainConfig field (repeatable), e.g. max_action_std=1: an ablation, "
+                   help="change one TrainConfig or HParams field (repeatable), e.g. max_action_std=1 or "
+                        "option_entropy_coef=0: an ablation, "
                         "kept under `ablations` beside the protocol's rows")
     args = p.parse_args(argv)
     from o2v_jax.agents import AGENT_NAMES

@@ -183,27 +183,43 @@ class ConfigError(ValueError):
 
 def parse_overrides(items: list[str], flag: str = "--set") -> dict:
     """`field=value` strings (a script's `flag`, e.g. ablations) -> TrainConfig changes, each
-    value parsed as the field's type: true/false for bools, comma-separated ints for tuples."""
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    value parsed as the field's type: true/false for bools, comma-separated ints for tuples.
+    A scalar hyperparameter's name (an HParams field, e.g. option_entropy_coef) goes into a
+    dict under "hparams"; `with_overrides` applies both."""
+    fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"hparams", "seed"}
+    hparam_fields = {f.name for f in dataclasses.fields(HParams)}
     out = {}
     for item in items:
         name, sep, value = item.partition("=")
-        if not sep or name not in fields or name in ("hparams", "seed"):
-            raise ConfigError(f"{flag} takes FIELD=VALUE with a TrainConfig field, got {item!r}")
-        default = getattr(TrainConfig(), name)
+        if not sep or name not in fields | hparam_fields:
+            raise ConfigError(f"{flag} takes FIELD=VALUE with a TrainConfig or HParams field, got {item!r}")
+        default = getattr(TrainConfig() if name in fields else HParams(), name)
         try:
             if isinstance(default, bool):
                 if value not in ("true", "false"):
                     raise ValueError
-                out[name] = value == "true"
+                parsed = value == "true"
             elif isinstance(default, tuple):
-                out[name] = tuple(int(v) for v in value.split(","))
+                parsed = tuple(int(v) for v in value.split(","))
             else:
-                out[name] = type(default)(value)
+                parsed = type(default)(value)
         except ValueError:
             kind = "true or false" if isinstance(default, bool) else type(default).__name__
             raise ConfigError(f"{flag} {name} takes {kind}, got {value!r}") from None
+        if name in fields:
+            out[name] = parsed
+        else:
+            out.setdefault("hparams", {})[name] = parsed
     return out
+
+
+def with_overrides(config: TrainConfig, items: list[str], flag: str = "--set") -> TrainConfig:
+    """`config` with the `field=value` changes of `parse_overrides` applied."""
+    changes = parse_overrides(items, flag)
+    hparams = changes.pop("hparams", None)
+    if hparams:
+        changes["hparams"] = config.hparams.replace(**hparams)
+    return dataclasses.replace(config, **changes)
 
 
 def validate(config: TrainConfig) -> None:

@@ -107,18 +107,6 @@ def test_parity_fields_added_later_count_as_their_defaults(tmp_path):
     assert load_earlier(out, lr)["ours"] == {}
 
 
-def test_parity_overrides_parse_by_field_type_and_reject_unknown_fields():
-    from benchmarks.brax_parity import parse_overrides
-    from o2v_jax.config import ConfigError
-
-    assert parse_overrides(["kernel_init=orthogonal", "state_dependent_std=false", "hidden=64,64",
-                            "num_epochs=8"]) == {"kernel_init": "orthogonal", "state_dependent_std": False,
-                                                 "hidden": (64, 64), "num_epochs": 8}
-    for bad in (["nope=1"], ["num_epochs"], ["state_dependent_std=yes"], ["seed=3"], ["num_epochs=x"]):
-        with pytest.raises(ConfigError):
-            parse_overrides(bad)
-
-
 def test_brax_settings_for_our_brax_preset_are_brax_published_ant_settings():
     """Brax's trainer gets our `--preset brax` config translated; on ant that must be Brax's
     published ant PPO settings (brax/training/learner), written out here by hand. Ablations of

@@ -89,3 +89,24 @@ def test_defaults_follow_the_device():
     baseline = config_from_args(build_parser().parse_args(["--env", "ant", "--algo", "dac", "--max-action-std", "1"]),
                                 accelerator=False)
     assert baseline.max_action_std == 1.0  # every algorithm's Gaussian head reads it
+
+
+def test_field_value_overrides_parse_by_field_type_and_reject_unknown_fields():
+    """The `--set` / `--ours-set` parser of the experiment and parity scripts."""
+    from o2v_jax.config import HParams, TrainConfig, parse_overrides, with_overrides
+
+    assert parse_overrides(["kernel_init=orthogonal", "state_dependent_std=false", "hidden=64,64",
+                            "num_epochs=8", "option_entropy_coef=0"]) == {
+        "kernel_init": "orthogonal", "state_dependent_std": False, "hidden": (64, 64), "num_epochs": 8,
+        "hparams": {"option_entropy_coef": 0.0}}
+    for bad, message in ((["nope=1"], "FIELD=VALUE"), (["num_epochs"], "FIELD=VALUE"), (["seed=3"], "FIELD=VALUE"),
+                         (["hparams=1"], "FIELD=VALUE"), (["state_dependent_std=yes"], "true or false"),
+                         (["num_epochs=x"], "num_epochs takes int"), (["clip_eps=wide"], "clip_eps takes float")):
+        with pytest.raises(ConfigError, match=message):
+            parse_overrides(bad, flag="--set")
+    # A hyperparameter change keeps the config's other hyperparameters, not HParams' defaults.
+    base = TrainConfig(num_epochs=3, hparams=HParams(learning_rate=1e-3, discount=0.9))
+    changed = with_overrides(base, ["option_entropy_coef=0", "max_action_std=1"])
+    assert changed.hparams == HParams(learning_rate=1e-3, discount=0.9, option_entropy_coef=0.0)
+    assert changed.max_action_std == 1.0 and changed.num_epochs == 3
+    assert with_overrides(base, []) == base
