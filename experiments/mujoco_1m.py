@@ -224,6 +224,20 @@ def protocol_num_envs(requested: int | None) -> int | None:
     return requested
 
 
+def configs_valid(configs) -> bool:
+    """Validate every config a call will train (this script's or experiments/transfer.py's),
+    ablation changes included, before anything compiles; False after one error line."""
+    from o2v_jax.config import ConfigError, validate
+
+    try:
+        for config in configs:
+            validate(config)
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return False
+    return True
+
+
 def write_record(record: dict, path: Path, summary: dict) -> None:
     """Write a results file (this script's or experiments/transfer.py's) with its summary and
     the devices its pairs ran on."""
@@ -385,14 +399,7 @@ def main(argv=None) -> int:
     args.num_envs = protocol_num_envs(args.num_envs)
     if args.num_envs is None:
         return 2
-    from o2v_jax.config import ConfigError, validate
-
-    try:  # every pair's config, ablation changes included, before anything compiles
-        for task in args.tasks:
-            for algo in args.algos:
-                validate(pair_config(task, algo, args))
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
+    if not configs_valid(pair_config(task, algo, args) for task in args.tasks for algo in args.algos):
         return 2
     changes = tuple(args.set)
     out = Path(args.out)

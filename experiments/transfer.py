@@ -190,19 +190,11 @@ def main(argv=None) -> int:
     elif not args.report:
         import jax
 
-        from experiments.mujoco_1m import protocol_num_envs
-        from o2v_jax.config import ConfigError, validate
+        from experiments.mujoco_1m import configs_valid, protocol_num_envs
 
         args.num_envs = protocol_num_envs(args.num_envs)
-        if args.num_envs is None:
-            return 2
-
-        try:
-            for pair in args.pairs:
-                for algo in args.algos:
-                    validate(transfer_config(pair, algo, args))
-        except ConfigError as err:
-            print(f"error: {err}", file=sys.stderr)
+        if args.num_envs is None or not configs_valid(
+                transfer_config(pair, algo, args) for pair in args.pairs for algo in args.algos):
             return 2
         from o2v_jax.run import RunInterrupted
 
