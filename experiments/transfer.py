@@ -119,10 +119,11 @@ def report(record: dict) -> str:
              "task 2 +- s.e.; n seeds of that many envs each); authors' numbers beside. `@gpu` rows ran on "
              "the named GPU with the seeds vmapped, the others on CPU.", "",
              "| pair | algo | here | device | authors |", "|---|---|---|---|---|"]
-    for pair, algos in record.get("summary", {}).items():
+    # From the rows, not the file's stored summary, which a file written by older code may lack
+    # fields of (or, after --report on rekeyed rows, disagree with).
+    for pair, algos in summarize(record["pairs"]).items():
         for algo, s in algos.items():
-            # Files summarised before the summary named its algo: the key starts with it.
-            a = AUTHORS.get(pair, {}).get(s.get("algo", algo.split("+")[0].split("@")[0]))
+            a = AUTHORS.get(pair, {}).get(s["algo"])
             envs = f", {s['num_envs']} envs" if s.get("num_envs") else ""
             lines.append(f"| {pair} | {algo} | {fmt(s['task1'])} -> {fmt(s['task2'])} ± {fmt(s['task2_se'])} "
                          f"(n={s['n']}{envs}) | {s.get('device', '')} | {'' if a is None else f'{a[0]} -> {a[1]}'} |")

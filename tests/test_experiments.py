@@ -233,7 +233,7 @@ def test_transfer_summary_and_report_table():
     assert summary["cartpole"]["o2v+std1"]["task2"] == 600.0  # a capped-std run is its own row
     assert summary["fish"]["dac@gpu"]["task1"] == 650.0 and summary["fish"]["dac"]["task1"] == 500.0
     assert summary["cartpole"]["o2v+std1"]["algo"] == "o2v"  # the authors' column is looked up by it
-    table = report({"device": "cpu", "summary": summary})
+    table = report({"device": "cpu", "pairs": pairs})
     assert "| cartpole | o2v | 850.0 -> 200.0 ± 100.0 (n=2) | cpu | 857.9 -> 966.2 |" in table
     assert "| cartpole | o2v+frozen | 850.0 -> 50.0 ± — (n=1) | cpu |" in table
     assert "| cartpole | o2v+std1 | 700.0 -> 600.0 ± — (n=1) | cpu | 857.9 -> 966.2 |" in table
