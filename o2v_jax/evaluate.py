@@ -1,8 +1,11 @@
-"""`python -m o2v_jax.evaluate RUN_DIR [--episodes N] [--deterministic]`: run a trained policy.
+"""`python -m o2v_jax.evaluate RUN_DIR [--episodes N] [--deterministic] [--decompose]`: run a trained policy.
 
 Loads the latest checkpoint (or `--step`), plays N whole episodes per seed in parallel (no
 auto-reset: an episode ends at termination or the run's time limit), prints mean +- std return
-and mean option duration, and writes RUN_DIR/eval.json.
+and mean option duration, and writes RUN_DIR/eval.json. `--options greedy|sampled` decides the
+option choice apart from the actions; `--decompose` plays the same episodes with options and
+actions each greedy or sampled (four ways; two for flat PPO) and writes RUN_DIR/eval-modes.json,
+which splits the gap between training returns (all sampled) and the greedy eval in two.
 """
 
 import argparse
@@ -13,10 +16,12 @@ from pathlib import Path
 import numpy as np
 
 
-def episode_rollout(trainer, episodes: int, deterministic: bool, record: bool = False):
+def episode_rollout(trainer, episodes: int, deterministic: bool, record: bool = False,
+                    greedy_options: bool | None = None):
     """rollout(params, obs_stats, key) -> per-episode return [N], length [N], option segments [N]
     and, with `record`, a trace of every step: option [T, N], alive [T, N] (1 while the episode
-    runs), raw obs [T, N, obs], action [T, N, act] and, for MJX tasks, qpos [T, N, nq]."""
+    runs), raw obs [T, N, obs], action [T, N, act] and, for MJX tasks, qpos [T, N, nq].
+    `deterministic` takes mean actions and, unless `greedy_options` says otherwise, most likely options."""
     import jax
     import jax.numpy as jnp
     from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
@@ -38,7 +43,7 @@ def episode_rollout(trainer, episodes: int, deterministic: bool, record: bool = 
         def step(carry, k):
             env_state, agent_carry, alive, ret, length, segments, last_option = carry
             obs = trainer.normalize(obs_stats, env_state.obs)
-            action, extras = agent.act(params, obs, agent_carry, k, deterministic)
+            action, extras = agent.act(params, obs, agent_carry, k, deterministic, greedy_options)
             nxt = env.step(env_state, jnp.clip(action, -1.0, 1.0))
             option = extras.get("option", jnp.zeros((episodes,), jnp.int32))
             new_segment = (option != last_option).astype(jnp.float32)
@@ -62,8 +67,10 @@ def episode_rollout(trainer, episodes: int, deterministic: bool, record: bool = 
 
 
 def evaluate(run_dir, episodes: int = 10, deterministic: bool = False, seed: int = 0, step: int | None = None,
-             write: bool = True) -> dict:
-    """Evaluate every seed of the run's checkpoint; returns (and writes) the eval record."""
+             write: bool = True, greedy_options: bool | None = None, run=None) -> dict:
+    """Evaluate every seed of the run's checkpoint; returns (and writes) the eval record.
+    `greedy_options` (default: `deterministic`) picks the most likely option apart from the
+    actions; `run`, a `load_run` result, saves loading it again."""
     import jax
 
     from o2v_jax.config import ConfigError
@@ -71,8 +78,9 @@ def evaluate(run_dir, episodes: int = 10, deterministic: bool = False, seed: int
 
     if episodes <= 0:
         raise ConfigError(f"--episodes must be positive, got {episodes}")
-    run = load_run(run_dir, step)
-    rollout = episode_rollout(run.trainer, episodes, deterministic)
+    run = load_run(run_dir, step) if run is None else run
+    greedy_options = deterministic if greedy_options is None else greedy_options
+    rollout = episode_rollout(run.trainer, episodes, deterministic, greedy_options=greedy_options)
     keys = jax.random.split(jax.random.PRNGKey(seed), run.config.num_seeds)
     returns, lengths, segments = jax.device_get(
         jax.jit(jax.vmap(rollout))(run.state.params, run.state.obs_stats, keys))  # each [seeds, N]
@@ -80,7 +88,9 @@ def evaluate(run_dir, episodes: int = 10, deterministic: bool = False, seed: int
     agent_steps = np.sum(lengths) / run.config.action_repeat
     record = {
         "step": run.step, "env": run.config.env, "algo": run.config.algo, "episodes_per_seed": episodes,
-        "deterministic": deterministic, "device": jax.devices()[0].device_kind,
+        "deterministic": deterministic and (greedy_options or not has_options),
+        "greedy_actions": deterministic, "greedy_options": greedy_options if has_options else None,
+        "device": jax.devices()[0].device_kind,
         "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
         "mean_episode_length": float(np.mean(lengths)),
         "mean_option_duration": float(agent_steps / np.sum(segments)) if has_options else None,
@@ -92,21 +102,65 @@ def evaluate(run_dir, episodes: int = 10, deterministic: bool = False, seed: int
     return record
 
 
+def decompose(run_dir, episodes: int = 10, seed: int = 0, step: int | None = None, write: bool = True) -> list:
+    """The same episodes (same reset keys) with options and actions each sampled or greedy:
+    four eval records, all-sampled first (what training returns measure) and all-greedy last;
+    two for an agent without options. Written to RUN_DIR/eval-modes.json."""
+    from o2v_jax.policy import load_run
+
+    run = load_run(run_dir, step)
+    option_modes = (False, True) if hasattr(run.trainer.agent, "num_options") else (False,)
+    records = [evaluate(run_dir, episodes, greedy_actions, seed, write=False, greedy_options=greedy_options, run=run)
+               for greedy_options in option_modes for greedy_actions in (False, True)]
+    if write:
+        (Path(run_dir) / "eval-modes.json").write_text(json.dumps(records, indent=2))
+    return records
+
+
+def mode_name(record: dict) -> str:
+    actions = "greedy" if record["greedy_actions"] else "sampled"
+    if record["greedy_options"] is None:
+        return f"actions {actions}"
+    return f"options {'greedy' if record['greedy_options'] else 'sampled'}, actions {actions}"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m o2v_jax.evaluate", description=__doc__.splitlines()[0])
     p.add_argument("run_dir", metavar="RUN_DIR")
     p.add_argument("--episodes", type=int, default=10, help="episodes per seed (default 10)")
     p.add_argument("--deterministic", action="store_true", help="most likely option and mean action")
+    p.add_argument("--options", choices=("greedy", "sampled"), default=None,
+                   help="option choice apart from the actions (default: greedy with --deterministic)")
+    p.add_argument("--decompose", action="store_true",
+                   help="the same episodes with options and actions each greedy or sampled; writes eval-modes.json")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the evaluation episodes")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
     args = p.parse_args(argv)
     from o2v_jax.config import ConfigError
 
+    if args.decompose and (args.deterministic or args.options):
+        print("error: --decompose plays every mode; drop --deterministic / --options", file=sys.stderr)
+        return 2
     try:
-        record = evaluate(args.run_dir, args.episodes, args.deterministic, args.seed, args.step)
+        if args.decompose:
+            records = decompose(args.run_dir, args.episodes, args.seed, args.step)
+        else:
+            greedy_options = None if args.options is None else args.options == "greedy"
+            record = evaluate(args.run_dir, args.episodes, args.deterministic, args.seed, args.step,
+                              greedy_options=greedy_options)
     except ConfigError as err:  # CheckpointError included
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if args.decompose:
+        first = records[0]
+        print(f"{first['env']} {first['algo']} step {first['step']:,}, {len(first['returns'])} seed(s) x "
+              f"{args.episodes} episodes, the same episodes each way:")
+        for record in records:
+            duration = record["mean_option_duration"]
+            print(f"  {mode_name(record):<36} return {record['mean_return']:10.2f} +- {record['std_return']:.2f}"
+                  f"{'' if duration is None else f', option duration {duration:.2f}'}")
+        print(f"wrote {Path(args.run_dir) / 'eval-modes.json'}")
+        return 0
     duration = record["mean_option_duration"]
     print(f"{record['env']} {record['algo']} step {record['step']:,}: return {record['mean_return']:.2f} "
           f"+- {record['std_return']:.2f} over {len(record['returns'])} seed(s) x {args.episodes} episodes"

@@ -140,6 +140,38 @@ def test_every_baseline_solves_point_goals(algo):
         assert float(metrics["option_duration"][-1]) > 1.0
 
 
+@pytest.mark.parametrize("algo", ["o2v", "dac", "ppoc", "ahp"])
+def test_greedy_options_decide_the_option_apart_from_the_actions(algo):
+    """act(deterministic, greedy_options): the option part follows greedy_options alone (the same
+    key draws the same option as a fully sampled act), the action part follows deterministic."""
+    config = replace(preset("point_goals", accelerator=False), algo=algo)
+    agent = make_train(config).agent
+    params = jax.jit(agent.init)(jax.random.PRNGKey(0))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (256, 4))
+    carry = agent.carry_from_option(jax.random.randint(jax.random.PRNGKey(2), (256,), 0, config.num_options))
+    key, other_key = jax.random.PRNGKey(3), jax.random.PRNGKey(4)
+
+    jitted_act = jax.jit(agent.act, static_argnums=(4, 5))
+
+    def act(k, deterministic, greedy_options=None):
+        action, extras = jitted_act(params, obs, carry, k, deterministic, greedy_options)
+        return np.asarray(action), np.asarray(extras["option"])
+
+    greedy_action, greedy_option = act(key, True)
+    sampled_action, sampled_option = act(key, False)
+    assert np.any(sampled_option != greedy_option)  # else the test could not tell the modes apart
+
+    action, option = act(other_key, False, greedy_options=True)
+    np.testing.assert_array_equal(option, greedy_option)
+    assert np.all(np.abs(action - greedy_action).max(-1) > 0)  # actions still sampled
+
+    action, option = act(key, True, greedy_options=False)
+    np.testing.assert_array_equal(option, sampled_option)
+    same = option == greedy_option
+    np.testing.assert_allclose(action[same], greedy_action[same], rtol=1e-6)  # mean of the chosen option
+    assert not np.allclose(action[~same], greedy_action[~same])
+
+
 def test_flat_ppo_runs_evaluates_and_loads_without_options(tmp_path):
     config = TrainConfig(env="point_goals", algo="ppo", total_steps=512, num_envs=8, unroll_length=16,
                          num_minibatches=2, episode_length=50, squash_actions=True, gae_horizon=4)

@@ -74,6 +74,30 @@ def test_evaluate_matches_a_plain_python_loop_over_load_policy(trained_run, caps
     assert record["mean_option_duration"] == pytest.approx(steps / segments)
 
 
+def test_decompose_plays_the_same_episodes_with_options_and_actions_each_greedy_or_sampled(trained_run, capsys):
+    assert evaluate_cli.main([str(trained_run), "--episodes", str(EPISODES), "--decompose"]) == 0
+    records = json.loads((trained_run / "eval-modes.json").read_text())
+    modes = [(r["greedy_options"], r["greedy_actions"]) for r in records]
+    assert modes == [(False, False), (False, True), (True, False), (True, True)]
+    printed = capsys.readouterr().out
+    for record in records:
+        assert f"{evaluate_cli.mode_name(record):<36} return {record['mean_return']:10.2f}" in printed
+    # The ends of the table are the plain evaluations of the same episodes.
+    for record, deterministic in ((records[0], False), (records[-1], True)):
+        plain = evaluate_cli.evaluate(trained_run, episodes=EPISODES, deterministic=deterministic, write=False)
+        np.testing.assert_allclose(record["returns"], plain["returns"])
+        assert record["deterministic"] is deterministic
+    # Each mode changes what is played.
+    returns = [np.array(r["returns"]) for r in records]
+    assert all(not np.allclose(returns[i], returns[j]) for i in range(4) for j in range(i))
+    mixed = evaluate_cli.evaluate(trained_run, episodes=EPISODES, deterministic=True, greedy_options=False,
+                                  write=False)
+    np.testing.assert_allclose(mixed["returns"], records[1]["returns"])
+    assert mixed["deterministic"] is False
+    assert evaluate_cli.main([str(trained_run), "--decompose", "--deterministic"]) == 2
+    assert "--decompose plays every mode" in capsys.readouterr().err
+
+
 class EndsAtFirstGoal(PointGoals):
     """Terminates on reaching the first goal; every reward after the end is nan, as a
     blown-up physics' would be (the evaluation keeps stepping ended episodes)."""

@@ -41,11 +41,13 @@ class AHPAgent(OptionCriticAgent):
     obs_size: int
     loss_groups: tuple[str, ...] = ("joint",)
 
-    def act(self, params, obs, carry: OptionCarry, key, deterministic: bool = False):
+    def act(self, params, obs, carry: OptionCarry, key, deterministic: bool = False,
+            greedy_options: bool | None = None):
+        greedy_options = deterministic if greedy_options is None else greedy_options
         k_option, k_action = jax.random.split(key)
         actors, beta, master_logits, q = self.network.apply(params, obs)
         beta_prev = losses.select(beta, carry.prev_option)
-        terminate, option = call_and_return(beta_prev, master_logits, carry, k_option, deterministic)
+        terminate, option = call_and_return(beta_prev, master_logits, carry, k_option, greedy_options)
         raw = self.chosen_actor(actors, option)
         x, action, action_logp = self.head.sample(raw, k_action, deterministic)
         extras = {"option": option, "prev_option": carry.prev_option, "is_first": carry.is_first,

@@ -23,8 +23,11 @@ class Agent(Protocol):
     def initial_carry(self, num_envs: int) -> Carry:
         """Per-env decision state carried across steps (e.g. the previous option)."""
 
-    def act(self, params: Params, obs: jax.Array, carry: Carry, key: jax.Array, deterministic: bool = False):
-        """obs [B, obs] -> (action [B, act], extras dict of [B] arrays)."""
+    def act(self, params: Params, obs: jax.Array, carry: Carry, key: jax.Array, deterministic: bool = False,
+            greedy_options: bool | None = None):
+        """obs [B, obs] -> (action [B, act], extras dict of [B] arrays). `deterministic`: the most
+        likely option and the mean action; `greedy_options`, where given, decides the option part
+        alone (an option agent's evaluation can then sample one and not the other)."""
 
     def carry_from_option(self, prev_option: jax.Array) -> Carry:
         """The carry of a caller who tracks only the previous option [B] (< 0: episode start);

@@ -84,11 +84,13 @@ class DACAgent(OptionCriticAgent):
         probs = high_policy_probs(beta_prev, jax.nn.softmax(master_logits), prev_option, is_first)
         return actors, probs, q
 
-    def act(self, params, obs, carry: OptionCarry, key, deterministic: bool = False):
+    def act(self, params, obs, carry: OptionCarry, key, deterministic: bool = False,
+            greedy_options: bool | None = None):
+        greedy_options = deterministic if greedy_options is None else greedy_options
         k_option, k_action = jax.random.split(key)
         actors, probs, q = self._high(params, obs, carry.prev_option, carry.is_first)
         log_probs = jnp.log(probs + TINY)
-        option = (jnp.argmax(probs, -1) if deterministic else jax.random.categorical(k_option, log_probs))
+        option = (jnp.argmax(probs, -1) if greedy_options else jax.random.categorical(k_option, log_probs))
         option = option.astype(jnp.int32)
         raw = self.chosen_actor(actors, option)
         x, action, action_logp = self.head.sample(raw, k_action, deterministic)

@@ -164,11 +164,13 @@ class O2VAgent(PreviousOptionCarry):
         zero = jnp.zeros((1,), jnp.int32)
         return self.network.init(key, dummy_obs, zero, jnp.zeros((1,), bool), zero)
 
-    def act(self, params, obs, carry: O2VCarry, key, deterministic: bool = False):
+    def act(self, params, obs, carry: O2VCarry, key, deterministic: bool = False,
+            greedy_options: bool | None = None):
+        greedy_options = deterministic if greedy_options is None else greedy_options
         net = self.network
         k_option, k_action = jax.random.split(key)
         logits = net.apply(params, obs, carry.prev_option, carry.is_first, method=net.option_logits)
-        option = jnp.argmax(logits, -1) if deterministic else jax.random.categorical(k_option, logits)
+        option = jnp.argmax(logits, -1) if greedy_options else jax.random.categorical(k_option, logits)
         option = option.astype(jnp.int32)
         mean, std = net.apply(params, obs, option, method=net.action_dist)
         action = mean if deterministic else mean + std * jax.random.normal(k_action, mean.shape)

@@ -58,7 +58,8 @@ class PPOAgent:
     def next_carry(self, carry, extras, episode_end):
         return ()
 
-    def act(self, params, obs, carry, key, deterministic: bool = False):
+    def act(self, params, obs, carry, key, deterministic: bool = False, greedy_options: bool | None = None):
+        del greedy_options  # no options to choose
         raw, value = self.network.apply(params, obs)
         x, action, logp = self.head.sample(raw, key, deterministic)
         return action, {"raw_action": x, "action_logp": logp, "value": value}

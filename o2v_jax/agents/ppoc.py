@@ -34,11 +34,13 @@ class PPOCAgent(OptionCriticAgent):
     obs_size: int
     loss_groups: tuple[str, ...] = ("option", "action")
 
-    def act(self, params, obs, carry: OptionCarry, key, deterministic: bool = False):
+    def act(self, params, obs, carry: OptionCarry, key, deterministic: bool = False,
+            greedy_options: bool | None = None):
+        greedy_options = deterministic if greedy_options is None else greedy_options
         k_option, k_action = jax.random.split(key)
         actors, beta, master_logits, q = self.network.apply(params, obs)
         terminate, option = call_and_return(losses.select(beta, carry.prev_option), master_logits, carry, k_option,
-                                            deterministic)
+                                            greedy_options)
         raw = self.chosen_actor(actors, option)
         x, action, action_logp = self.head.sample(raw, k_action, deterministic)
         master_probs = jax.nn.softmax(master_logits)
