@@ -164,6 +164,7 @@ def main(argv=None) -> int:
     duration = record["mean_option_duration"]
     print(f"{record['env']} {record['algo']} step {record['step']:,}: return {record['mean_return']:.2f} "
           f"+- {record['std_return']:.2f} over {len(record['returns'])} seed(s) x {args.episodes} episodes"
+          f"{'' if args.options is None else f' ({mode_name(record)})'}"
           f"{'' if duration is None else f', mean option duration {duration:.2f} steps'}; "
           f"wrote {Path(args.run_dir) / 'eval.json'}")
     return 0

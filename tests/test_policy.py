@@ -94,6 +94,10 @@ def test_decompose_plays_the_same_episodes_with_options_and_actions_each_greedy_
                                   write=False)
     np.testing.assert_allclose(mixed["returns"], records[1]["returns"])
     assert mixed["deterministic"] is False
+    assert evaluate_cli.main([str(trained_run), "--episodes", str(EPISODES), "--deterministic",
+                              "--options", "sampled"]) == 0
+    printed = capsys.readouterr().out
+    assert f"return {mixed['mean_return']:.2f}" in printed and "(options sampled, actions greedy)" in printed
     assert evaluate_cli.main([str(trained_run), "--decompose", "--deterministic"]) == 2
     assert "--decompose plays every mode" in capsys.readouterr().err
 
