@@ -16,12 +16,14 @@ from pathlib import Path
 import numpy as np
 
 
-def episode_rollout(trainer, episodes: int, deterministic: bool, record: bool = False,
+def episode_rollout(trainer, episodes: int, deterministic: bool = False, record: bool = False,
                     greedy_options: bool | None = None):
-    """rollout(params, obs_stats, key) -> per-episode return [N], length [N], option segments [N]
-    and, with `record`, a trace of every step: option [T, N], alive [T, N] (1 while the episode
-    runs), raw obs [T, N, obs], action [T, N, act] and, for MJX tasks, qpos [T, N, nq].
-    `deterministic` takes mean actions and, unless `greedy_options` says otherwise, most likely options."""
+    """rollout(params, obs_stats, key, modes=None) -> per-episode return [N], length [N], option
+    segments [N] and, with `record`, a trace of every step: option [T, N], alive [T, N] (1 while
+    the episode runs), raw obs [T, N, obs], action [T, N, act] and, for MJX tasks, qpos [T, N, nq].
+    `deterministic` takes mean actions and, unless `greedy_options` says otherwise, most likely
+    options; `modes`, a pair of traced bools [] (greedy actions, greedy options), replaces both,
+    so one compiled rollout plays every mode."""
     import jax
     import jax.numpy as jnp
     from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
@@ -33,7 +35,8 @@ def episode_rollout(trainer, episodes: int, deterministic: bool, record: bool = 
                       batch_size=episodes)
     num_steps = -(-config.episode_length // config.action_repeat)
 
-    def rollout(params, obs_stats, key):
+    def rollout(params, obs_stats, key, modes=None):
+        greedy_actions, greedy_opts = (deterministic, greedy_options) if modes is None else modes
         k_reset, k_act = jax.random.split(key)
         env_state = env.reset(k_reset)
         zeros = jnp.zeros((episodes,), jnp.float32)
@@ -43,7 +46,7 @@ def episode_rollout(trainer, episodes: int, deterministic: bool, record: bool = 
         def step(carry, k):
             env_state, agent_carry, alive, ret, length, segments, last_option = carry
             obs = trainer.normalize(obs_stats, env_state.obs)
-            action, extras = agent.act(params, obs, agent_carry, k, deterministic, greedy_options)
+            action, extras = agent.act(params, obs, agent_carry, k, greedy_actions, greedy_opts)
             nxt = env.step(env_state, jnp.clip(action, -1.0, 1.0))
             option = extras.get("option", jnp.zeros((episodes,), jnp.int32))
             new_segment = (option != last_option).astype(jnp.float32)
@@ -81,12 +84,26 @@ def evaluate(run_dir, episodes: int = 10, deterministic: bool = False, seed: int
     run = load_run(run_dir, step) if run is None else run
     greedy_options = deterministic if greedy_options is None else greedy_options
     rollout = episode_rollout(run.trainer, episodes, deterministic, greedy_options=greedy_options)
-    keys = jax.random.split(jax.random.PRNGKey(seed), run.config.num_seeds)
-    returns, lengths, segments = jax.device_get(
-        jax.jit(jax.vmap(rollout))(run.state.params, run.state.obs_stats, keys))  # each [seeds, N]
+    outcome = jax.jit(jax.vmap(rollout))(run.state.params, run.state.obs_stats, eval_keys(run, seed))
+    record = eval_record(run, episodes, deterministic, greedy_options, *jax.device_get(outcome))
+    if write:
+        (Path(run_dir) / "eval.json").write_text(json.dumps(record, indent=2))
+    return record
+
+
+def eval_keys(run, seed: int):
+    import jax
+
+    return jax.random.split(jax.random.PRNGKey(seed), run.config.num_seeds)
+
+
+def eval_record(run, episodes: int, deterministic: bool, greedy_options: bool, returns, lengths, segments) -> dict:
+    """The eval record of per-episode returns, lengths and option segments, each [seeds, N]."""
+    import jax
+
     has_options = hasattr(run.trainer.agent, "num_options")
     agent_steps = np.sum(lengths) / run.config.action_repeat
-    record = {
+    return {
         "step": run.step, "env": run.config.env, "algo": run.config.algo, "episodes_per_seed": episodes,
         "deterministic": deterministic and (greedy_options or not has_options),
         "greedy_actions": deterministic, "greedy_options": greedy_options if has_options else None,
@@ -97,24 +114,41 @@ def evaluate(run_dir, episodes: int = 10, deterministic: bool = False, seed: int
         "mean_return_per_seed": [float(r) for r in np.mean(returns, axis=1)],
         "returns": np.round(returns, 4).tolist(),
     }
-    if write:
-        (Path(run_dir) / "eval.json").write_text(json.dumps(record, indent=2))
-    return record
 
 
 def decompose(run_dir, episodes: int = 10, seed: int = 0, step: int | None = None, write: bool = True) -> list:
     """The same episodes (same reset keys) with options and actions each sampled or greedy:
     four eval records, all-sampled first (what training returns measure) and all-greedy last;
-    two for an agent without options. Written to RUN_DIR/eval-modes.json."""
+    two for an agent without options. Written to RUN_DIR/eval-modes.json. The modes are traced
+    arguments of one compiled rollout, so it compiles once, not once per mode."""
+    import jax
+    import jax.numpy as jnp
+
+    from o2v_jax.config import ConfigError
     from o2v_jax.policy import load_run
 
+    if episodes <= 0:
+        raise ConfigError(f"--episodes must be positive, got {episodes}")
     run = load_run(run_dir, step)
+    rollout = mode_rollout(run, episodes)
+    keys = eval_keys(run, seed)
     option_modes = (False, True) if hasattr(run.trainer.agent, "num_options") else (False,)
-    records = [evaluate(run_dir, episodes, greedy_actions, seed, write=False, greedy_options=greedy_options, run=run)
-               for greedy_options in option_modes for greedy_actions in (False, True)]
+    records = []
+    for greedy_options in option_modes:
+        for greedy_actions in (False, True):
+            modes = (jnp.asarray(greedy_actions), jnp.asarray(greedy_options))
+            outcome = rollout(run.state.params, run.state.obs_stats, keys, modes)
+            records.append(eval_record(run, episodes, greedy_actions, greedy_options, *jax.device_get(outcome)))
     if write:
         (Path(run_dir) / "eval-modes.json").write_text(json.dumps(records, indent=2))
     return records
+
+
+def mode_rollout(run, episodes: int):
+    """The jitted rollout of every seed with the modes as its last, traced argument."""
+    import jax
+
+    return jax.jit(jax.vmap(episode_rollout(run.trainer, episodes), in_axes=(0, 0, 0, None)))
 
 
 def mode_name(record: dict) -> str:

@@ -171,6 +171,17 @@ def test_greedy_options_decide_the_option_apart_from_the_actions(algo):
     np.testing.assert_allclose(action[same], greedy_action[same], rtol=1e-6)  # mean of the chosen option
     assert not np.allclose(action[~same], greedy_action[~same])
 
+    # Traced modes (one program for all four, as `evaluate --decompose` runs them) act as the static ones.
+    traced_act = jax.jit(agent.act)
+    for deterministic in (False, True):
+        for greedy_options in (False, True):
+            want_action, want_extras = jitted_act(params, obs, carry, key, deterministic, greedy_options)
+            got_action, got_extras = traced_act(params, obs, carry, key, jnp.asarray(deterministic),
+                                                jnp.asarray(greedy_options))
+            np.testing.assert_array_equal(got_extras["option"], want_extras["option"])
+            np.testing.assert_allclose(got_action, want_action, rtol=1e-5, atol=1e-6)
+    assert traced_act._cache_size() == 1
+
 
 def test_flat_ppo_runs_evaluates_and_loads_without_options(tmp_path):
     config = TrainConfig(env="point_goals", algo="ppo", total_steps=512, num_envs=8, unroll_length=16,

@@ -102,6 +102,15 @@ def test_decompose_plays_the_same_episodes_with_options_and_actions_each_greedy_
     assert "--decompose plays every mode" in capsys.readouterr().err
 
 
+def test_decompose_compiles_one_rollout_for_every_mode(trained_run, monkeypatch):
+    rollouts = []
+    real = evaluate_cli.mode_rollout
+    monkeypatch.setattr(evaluate_cli, "mode_rollout", lambda *args: rollouts.append(real(*args)) or rollouts[-1])
+    records = evaluate_cli.decompose(trained_run, episodes=EPISODES, write=False)
+    assert len(records) == 4 and len(rollouts) == 1
+    assert rollouts[0]._cache_size() == 1  # the modes are traced: four modes, one program
+
+
 class EndsAtFirstGoal(PointGoals):
     """Terminates on reaching the first goal; every reward after the end is nan, as a
     blown-up physics' would be (the evaluation keeps stepping ended episodes)."""

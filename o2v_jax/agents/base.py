@@ -27,7 +27,8 @@ class Agent(Protocol):
             greedy_options: bool | None = None):
         """obs [B, obs] -> (action [B, act], extras dict of [B] arrays). `deterministic`: the most
         likely option and the mean action; `greedy_options`, where given, decides the option part
-        alone (an option agent's evaluation can then sample one and not the other)."""
+        alone (an option agent's evaluation can then sample one and not the other). Either may be a
+        traced bool [] (`agents.common.choose`): one compiled program then serves every mode."""
 
     def carry_from_option(self, prev_option: jax.Array) -> Carry:
         """The carry of a caller who tracks only the previous option [B] (< 0: episode start);

@@ -16,6 +16,15 @@ ACTIVATIONS: dict[str, Callable] = {"tanh": nn.tanh, "relu": nn.relu, "swish": n
 MIN_STD = 1e-3
 
 
+def choose(greedy, if_greedy: Callable, if_sampled: Callable):
+    """The greedy or the sampled value of a choice. A Python bool picks one branch at trace time,
+    so training (always sampled) traces only its own; a traced bool [] computes both and selects
+    with `where`, so one compiled program serves both modes (`evaluate --decompose`)."""
+    if isinstance(greedy, bool):
+        return if_greedy() if greedy else if_sampled()
+    return jax.tree.map(lambda a, b: jnp.where(greedy, a, b), if_greedy(), if_sampled())
+
+
 class MLP(nn.Module):
     widths: tuple[int, ...]
     out: int
@@ -65,10 +74,11 @@ class GaussianHead(NamedTuple):
         mean = loc if self.squash else nn.tanh(loc)
         return mean, action_std(scale, self.max_std)
 
-    def sample(self, raw, key, deterministic: bool):
-        """(pre-squash sample, action for the environment, log-prob of the sample)."""
+    def sample(self, raw, key, deterministic):
+        """(pre-squash sample, action for the environment, log-prob of the sample); `deterministic`
+        a bool or a traced bool [] (see `choose`)."""
         mean, std = self.split(raw)
-        x = mean if deterministic else mean + std * jax.random.normal(key, mean.shape)
+        x = choose(deterministic, lambda: mean, lambda: mean + std * jax.random.normal(key, mean.shape))
         return x, (jnp.tanh(x) if self.squash else x), self.log_prob(raw, x)
 
     def log_prob(self, raw, x):
@@ -150,15 +160,14 @@ class PreviousOptionCarry:
         return option_rollout_metrics(extras, self.num_options)
 
 
-def call_and_return(beta_prev, master_logits, carry: OptionCarry, key, deterministic: bool):
+def call_and_return(beta_prev, master_logits, carry: OptionCarry, key, deterministic):
     """Terminate o_prev with probability beta_prev [B] (always at an episode's start), then draw
     from pi_O(.|s) = softmax(master_logits) [B, K]: (terminate [B] float, option [B] int32)."""
     k_term, k_option = jax.random.split(key)
-    if deterministic:
-        terminate, chosen = beta_prev > 0.5, jnp.argmax(master_logits, -1)
-    else:
-        terminate = jax.random.uniform(k_term, beta_prev.shape) < beta_prev
-        chosen = jax.random.categorical(k_option, master_logits)
+    terminate, chosen = choose(
+        deterministic, lambda: (beta_prev > 0.5, jnp.argmax(master_logits, -1).astype(jnp.int32)),
+        lambda: (jax.random.uniform(k_term, beta_prev.shape) < beta_prev,
+                 jax.random.categorical(k_option, master_logits).astype(jnp.int32)))
     terminate = terminate | carry.is_first
     option = jnp.where(terminate, chosen, carry.prev_option).astype(jnp.int32)
     return terminate.astype(jnp.float32), option

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
-from o2v_jax.agents.common import (MLP, GaussianHead, OptionCarry, PreviousOptionCarry, gaussian_head,
+from o2v_jax.agents.common import (MLP, GaussianHead, OptionCarry, PreviousOptionCarry, choose, gaussian_head,
                                    option_mlps, two_mdp_targets)
 
 TINY = 1e-8  # keeps log pi_H finite where a probability is exactly 0
@@ -90,8 +90,8 @@ class DACAgent(OptionCriticAgent):
         k_option, k_action = jax.random.split(key)
         actors, probs, q = self._high(params, obs, carry.prev_option, carry.is_first)
         log_probs = jnp.log(probs + TINY)
-        option = (jnp.argmax(probs, -1) if greedy_options else jax.random.categorical(k_option, log_probs))
-        option = option.astype(jnp.int32)
+        option = choose(greedy_options, lambda: jnp.argmax(probs, -1).astype(jnp.int32),
+                        lambda: jax.random.categorical(k_option, log_probs).astype(jnp.int32))
         raw = self.chosen_actor(actors, option)
         x, action, action_logp = self.head.sample(raw, k_action, deterministic)
         extras = {"option": option, "prev_option": carry.prev_option, "is_first": carry.is_first,

@@ -16,7 +16,8 @@ import jax.numpy as jnp
 
 from o2v_jax import losses
 from o2v_jax.agents.base import Minibatch
-from o2v_jax.agents.common import ACTIVATIONS, OptionCarry, PreviousOptionCarry, action_std, two_mdp_targets
+from o2v_jax.agents.common import (ACTIVATIONS, OptionCarry, PreviousOptionCarry, action_std, choose,
+                                   two_mdp_targets)
 from o2v_jax.agents.init import orthogonal
 from o2v_jax.config import HParams, TrainConfig
 
@@ -170,10 +171,10 @@ class O2VAgent(PreviousOptionCarry):
         net = self.network
         k_option, k_action = jax.random.split(key)
         logits = net.apply(params, obs, carry.prev_option, carry.is_first, method=net.option_logits)
-        option = jnp.argmax(logits, -1) if greedy_options else jax.random.categorical(k_option, logits)
-        option = option.astype(jnp.int32)
+        option = choose(greedy_options, lambda: jnp.argmax(logits, -1).astype(jnp.int32),
+                        lambda: jax.random.categorical(k_option, logits).astype(jnp.int32))
         mean, std = net.apply(params, obs, option, method=net.action_dist)
-        action = mean if deterministic else mean + std * jax.random.normal(k_action, mean.shape)
+        action = choose(deterministic, lambda: mean, lambda: mean + std * jax.random.normal(k_action, mean.shape))
         q = net.apply(params, obs, method=net.q_values)
         extras = {
             "option": option,
