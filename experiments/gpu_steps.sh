@@ -21,6 +21,7 @@ case "$STEP:$DEV" in
     for f in $(find $SP/jaxlib $SP/jax_plugins $SP/jax_cuda* -name '*.so*' 2>/dev/null); do strings $f | grep -oE 'xla_gpu_[a-z0-9_]*(split|gemm|autotun|command_buffer)[a-z0-9_]*'; done | sort -u > $OUT/xla_flags.txt; wc -l $OUT/xla_flags.txt
     timeout 250 python -m benchmarks.throughput --algos o2v --no-brax --out-dir $OUT/default
     XLA_FLAGS=--xla_gpu_enable_triton_gemm=false timeout 250 python -m benchmarks.throughput --algos o2v --no-brax --out-dir $OUT/notriton ;;
+  seeds:*) timeout 560 python -m benchmarks.throughput --sweep seeds --algos o2v --no-brax --seeds 1 16 --seed-envs 64 --out-dir $OUT/seeds64 ;;
   *) echo "unknown step $STEP"; exit 2 ;;
 esac
 echo "files:"; ls $OUT
