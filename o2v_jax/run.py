@@ -106,7 +106,8 @@ class RunInterrupted(RuntimeError):
 
 class _StopFlag:
     """First SIGINT/SIGTERM asks the loop to stop after the chunk in flight; a second SIGINT
-    stops at once."""
+    raises KeyboardInterrupt at once, the chunk in flight unsaved (`sharding.wait_ready` lets it
+    arrive mid-chunk)."""
 
     def __init__(self):
         self.signum = None
@@ -331,6 +332,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
                 t_chunk = time.perf_counter()
                 state, metrics = chunk(state)
                 state = host_steps.refresh(state)
+                sharding.wait_ready(metrics)
                 metrics = sharding.to_host(metrics)
                 now = time.perf_counter()
                 step = (c + 1) * steps_per_chunk

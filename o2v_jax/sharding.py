@@ -100,6 +100,19 @@ def constrain_batch(tree, mesh: Mesh | None, axis: int):
     return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, spec), tree)
 
 
+def wait_ready(tree, longest_sleep_s: float = 0.05) -> None:
+    """Return once every array of `tree` is computed, sleeping in short steps: a blocking read
+    holds the main thread inside XLA, where Python runs no signal handler until the chunk ends,
+    so a second Ctrl-C could not stop a long chunk."""
+    import time
+
+    for x in jax.tree.leaves(tree):
+        sleep = 1e-4
+        while isinstance(x, jax.Array) and not x.is_ready():
+            time.sleep(sleep)
+            sleep = min(2 * sleep, longest_sleep_s)
+
+
 def to_host(tree):
     """numpy copies of replicated (or fully addressable) arrays, on every process."""
     def one(x):

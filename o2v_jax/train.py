@@ -243,6 +243,7 @@ def main(argv=None) -> int:
     options = RunOptions(progress=not args.no_progress, checkpoint_every=args.checkpoint_every,
                          keep_checkpoints=args.keep_checkpoints, resume=args.resume is not None,
                          tensorboard=not args.no_tensorboard, wandb_project=args.wandb, devices=args.devices)
+    out = None
     try:
         config = resume_config_from_args(args) if args.resume else config_from_args(args, accelerator)
         check_options(options)
@@ -257,6 +258,13 @@ def main(argv=None) -> int:
     except RunInterrupted as err:
         print(str(err), file=sys.stderr)
         return err.exit_code
+    except KeyboardInterrupt:  # the second Ctrl-C
+        resume = f"; resume with: python -m o2v_jax.train --resume {out}" if out else ""
+        print("stopped at once by a second SIGINT; the chunk in flight is not saved, the earlier "
+              f"checkpoints are kept{resume}", file=sys.stderr)
+        sys.stderr.flush()
+        sys.stdout.flush()
+        os._exit(130)  # exiting normally would wait for the computation still running in XLA
     return 0
 
 
