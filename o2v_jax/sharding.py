@@ -100,10 +100,11 @@ def constrain_batch(tree, mesh: Mesh | None, axis: int):
     return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, spec), tree)
 
 
-def wait_ready(tree, longest_sleep_s: float = 0.05) -> None:
+def wait_ready(tree, longest_sleep_s: float = 0.005) -> None:
     """Return once every array of `tree` is computed, sleeping in short steps: a blocking read
     holds the main thread inside XLA, where Python runs no signal handler until the chunk ends,
-    so a second Ctrl-C could not stop a long chunk."""
+    so a second Ctrl-C could not stop a long chunk. The sleeps stay short (at most 5 ms late on a
+    GPU chunk of seconds)."""
     import time
 
     for x in jax.tree.leaves(tree):
