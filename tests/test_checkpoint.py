@@ -123,17 +123,24 @@ def test_fresh_run_into_a_directory_with_checkpoints_is_refused(finished_run):
         train(TINY, finished_run, QUIET)
 
 
+def start_training_until_logged(args, out, lines: int, timeout_s: float = 300):
+    """`python -m o2v_jax.train ARGS` in a subprocess, returned once metrics.jsonl has `lines` lines:
+    (process, metrics path, the deadline it was given)."""
+    proc = subprocess.Popen([sys.executable, "-m", "o2v_jax.train", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=CPU_ENV)
+    metrics = out / "metrics.jsonl"
+    deadline = time.time() + timeout_s
+    while time.time() < deadline and not (metrics.exists() and metrics.read_text().count("\n") >= lines):
+        time.sleep(0.1)
+    return proc, metrics, deadline
+
+
 def test_sigint_finishes_the_chunk_writes_a_checkpoint_and_the_run_resumes(tmp_path):
     out = tmp_path / "run"
     args = ["--env", "point_goals", "--total-steps", "400000", "--num-envs", "8", "--unroll-length", "16",
             "--num-minibatches", "2", "--iterations-per-chunk", "2", "--checkpoint-every", "10000000",
             "--no-progress", "--no-tensorboard", "--out", str(out)]
-    proc = subprocess.Popen([sys.executable, "-m", "o2v_jax.train", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=CPU_ENV)
-    metrics = out / "metrics.jsonl"
-    deadline = time.time() + 240
-    while time.time() < deadline and not (metrics.exists() and metrics.read_text().count("\n") >= 2):
-        time.sleep(0.2)
+    proc, metrics, _ = start_training_until_logged(args, out, lines=2)
     assert checkpoint.available_steps(out) == []  # the schedule alone would write only at the end
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=120)
@@ -205,12 +212,7 @@ def test_a_second_sigint_stops_a_long_chunk_at_once_and_keeps_the_last_checkpoin
     args = ["--env", "point_goals", "--total-steps", "327680", "--num-envs", "64", "--unroll-length", "16",
             "--num-minibatches", "2", "--num-epochs", "1", "--iterations-per-chunk", "160", "--no-progress",
             "--no-tensorboard", "--compile-cache", "off", "--out", str(out)]
-    proc = subprocess.Popen([sys.executable, "-m", "o2v_jax.train", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=CPU_ENV)
-    metrics = out / "metrics.jsonl"
-    deadline = time.time() + 300
-    while time.time() < deadline and not (metrics.exists() and metrics.read_text().count("\n") >= 1):
-        time.sleep(0.1)
+    proc, metrics, deadline = start_training_until_logged(args, out, lines=1)
     first_chunk_s = 163_840 / json.loads(metrics.read_text().splitlines()[0])["sps"]
     while time.time() < deadline and checkpoint.available_steps(out) != [163_840]:
         time.sleep(0.1)
