@@ -70,10 +70,10 @@ def episode_rollout(trainer, episodes: int, deterministic: bool = False, record:
 
 
 def evaluate(run_dir, episodes: int = 10, deterministic: bool = False, seed: int = 0, step: int | None = None,
-             write: bool = True, greedy_options: bool | None = None, run=None) -> dict:
+             write: bool = True, greedy_options: bool | None = None) -> dict:
     """Evaluate every seed of the run's checkpoint; returns (and writes) the eval record.
     `greedy_options` (default: `deterministic`) picks the most likely option apart from the
-    actions; `run`, a `load_run` result, saves loading it again."""
+    actions."""
     import jax
 
     from o2v_jax.config import ConfigError
@@ -81,7 +81,7 @@ def evaluate(run_dir, episodes: int = 10, deterministic: bool = False, seed: int
 
     if episodes <= 0:
         raise ConfigError(f"--episodes must be positive, got {episodes}")
-    run = load_run(run_dir, step) if run is None else run
+    run = load_run(run_dir, step)
     greedy_options = deterministic if greedy_options is None else greedy_options
     rollout = episode_rollout(run.trainer, episodes, deterministic, greedy_options=greedy_options)
     outcome = jax.jit(jax.vmap(rollout))(run.state.params, run.state.obs_stats, eval_keys(run, seed))
