@@ -74,7 +74,33 @@ def evaluate(run_dir, episodes: int = 10, deterministic: bool = False, seed: int
     """Evaluate every seed of the run's checkpoint; returns (and writes) the eval record.
     `greedy_options` (default: `deterministic`) picks the most likely option apart from the
     actions."""
+    greedy_options = deterministic if greedy_options is None else greedy_options
+    record = play(run_dir, step, episodes, seed, lambda has_options: [(deterministic, greedy_options)])[0]
+    if write:
+        (Path(run_dir) / "eval.json").write_text(json.dumps(record, indent=2))
+    return record
+
+
+def decompose(run_dir, episodes: int = 10, seed: int = 0, step: int | None = None, write: bool = True) -> list:
+    """The same episodes (same reset keys) with options and actions each sampled or greedy:
+    four eval records, all-sampled first (what training returns measure) and all-greedy last;
+    two for an agent without options. Written to RUN_DIR/eval-modes.json."""
+    def every_mode(has_options):
+        return [(actions, options) for options in ((False, True) if has_options else (False,))
+                for actions in (False, True)]
+
+    records = play(run_dir, step, episodes, seed, every_mode)
+    if write:
+        (Path(run_dir) / "eval-modes.json").write_text(json.dumps(records, indent=2))
+    return records
+
+
+def play(run_dir, step: int | None, episodes: int, seed: int, modes) -> list:
+    """One eval record per (greedy_actions, greedy_options) pair of `modes(has_options)`, every
+    mode on the same episodes (same reset and action keys). The modes are traced arguments of one
+    compiled rollout, so several modes compile once."""
     import jax
+    import jax.numpy as jnp
 
     from o2v_jax.config import ConfigError
     from o2v_jax.policy import load_run
@@ -82,19 +108,21 @@ def evaluate(run_dir, episodes: int = 10, deterministic: bool = False, seed: int
     if episodes <= 0:
         raise ConfigError(f"--episodes must be positive, got {episodes}")
     run = load_run(run_dir, step)
-    greedy_options = deterministic if greedy_options is None else greedy_options
-    rollout = episode_rollout(run.trainer, episodes, deterministic, greedy_options=greedy_options)
-    outcome = jax.jit(jax.vmap(rollout))(run.state.params, run.state.obs_stats, eval_keys(run, seed))
-    record = eval_record(run, episodes, deterministic, greedy_options, *jax.device_get(outcome))
-    if write:
-        (Path(run_dir) / "eval.json").write_text(json.dumps(record, indent=2))
-    return record
+    rollout = mode_rollout(run, episodes)
+    keys = jax.random.split(jax.random.PRNGKey(seed), run.config.num_seeds)
+    records = []
+    for greedy_actions, greedy_options in modes(hasattr(run.trainer.agent, "num_options")):
+        outcome = rollout(run.state.params, run.state.obs_stats, keys,
+                          (jnp.asarray(greedy_actions), jnp.asarray(greedy_options)))
+        records.append(eval_record(run, episodes, greedy_actions, greedy_options, *jax.device_get(outcome)))
+    return records
 
 
-def eval_keys(run, seed: int):
+def mode_rollout(run, episodes: int):
+    """The jitted rollout of every seed with the modes as its last, traced argument."""
     import jax
 
-    return jax.random.split(jax.random.PRNGKey(seed), run.config.num_seeds)
+    return jax.jit(jax.vmap(episode_rollout(run.trainer, episodes), in_axes=(0, 0, 0, None)))
 
 
 def eval_record(run, episodes: int, deterministic: bool, greedy_options: bool, returns, lengths, segments) -> dict:
@@ -114,41 +142,6 @@ def eval_record(run, episodes: int, deterministic: bool, greedy_options: bool, r
         "mean_return_per_seed": [float(r) for r in np.mean(returns, axis=1)],
         "returns": np.round(returns, 4).tolist(),
     }
-
-
-def decompose(run_dir, episodes: int = 10, seed: int = 0, step: int | None = None, write: bool = True) -> list:
-    """The same episodes (same reset keys) with options and actions each sampled or greedy:
-    four eval records, all-sampled first (what training returns measure) and all-greedy last;
-    two for an agent without options. Written to RUN_DIR/eval-modes.json. The modes are traced
-    arguments of one compiled rollout, so it compiles once, not once per mode."""
-    import jax
-    import jax.numpy as jnp
-
-    from o2v_jax.config import ConfigError
-    from o2v_jax.policy import load_run
-
-    if episodes <= 0:
-        raise ConfigError(f"--episodes must be positive, got {episodes}")
-    run = load_run(run_dir, step)
-    rollout = mode_rollout(run, episodes)
-    keys = eval_keys(run, seed)
-    option_modes = (False, True) if hasattr(run.trainer.agent, "num_options") else (False,)
-    records = []
-    for greedy_options in option_modes:
-        for greedy_actions in (False, True):
-            modes = (jnp.asarray(greedy_actions), jnp.asarray(greedy_options))
-            outcome = rollout(run.state.params, run.state.obs_stats, keys, modes)
-            records.append(eval_record(run, episodes, greedy_actions, greedy_options, *jax.device_get(outcome)))
-    if write:
-        (Path(run_dir) / "eval-modes.json").write_text(json.dumps(records, indent=2))
-    return records
-
-
-def mode_rollout(run, episodes: int):
-    """The jitted rollout of every seed with the modes as its last, traced argument."""
-    import jax
-
-    return jax.jit(jax.vmap(episode_rollout(run.trainer, episodes), in_axes=(0, 0, 0, None)))
 
 
 def mode_name(record: dict) -> str:
