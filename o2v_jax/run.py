@@ -104,17 +104,29 @@ class RunInterrupted(RuntimeError):
         return 128 + self.signum
 
 
+class StopAtOnce(KeyboardInterrupt):
+    """A second SIGINT/SIGTERM: stop now, the chunk in flight unsaved, earlier checkpoints kept."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
 class _StopFlag:
-    """First SIGINT/SIGTERM asks the loop to stop after the chunk in flight; a second SIGINT
-    raises KeyboardInterrupt at once, the chunk in flight unsaved (`sharding.wait_ready` lets it
-    arrive mid-chunk)."""
+    """First SIGINT/SIGTERM asks the loop to stop after the chunk in flight; a second one of
+    either raises StopAtOnce, the chunk in flight unsaved (`sharding.wait_ready` lets it arrive
+    mid-chunk). A scheduler's repeated SIGTERM before its SIGKILL then ends the run cleanly."""
 
     def __init__(self):
         self.signum = None
 
     def handler(self, signum, frame):
-        if self.signum is not None and signum == signal.SIGINT:
-            raise KeyboardInterrupt
+        if self.signum is not None:
+            raise StopAtOnce(signum)
         self.signum = signum
 
 

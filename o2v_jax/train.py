@@ -6,6 +6,7 @@ Brax scale on a GPU); every flag given overrides its preset value.
 
 import argparse
 import os
+import signal
 import sys
 import time
 from dataclasses import replace
@@ -258,13 +259,15 @@ def main(argv=None) -> int:
     except RunInterrupted as err:
         print(str(err), file=sys.stderr)
         return err.exit_code
-    except KeyboardInterrupt:  # the second Ctrl-C
+    except KeyboardInterrupt as err:  # the second Ctrl-C or SIGTERM (StopAtOnce), or one outside the loop
+        signum = getattr(err, "signum", signal.SIGINT)
+        cause = f"a second {signal.Signals(signum).name}" if hasattr(err, "signum") else "SIGINT"
         resume = f"; resume with: python -m o2v_jax.train --resume {out}" if out else ""
-        print("stopped at once by a second SIGINT; the chunk in flight is not saved, the earlier "
+        print(f"stopped at once by {cause}; the chunk in flight is not saved, the earlier "
               f"checkpoints are kept{resume}", file=sys.stderr)
         sys.stderr.flush()
         sys.stdout.flush()
-        os._exit(130)  # exiting normally would wait for the computation still running in XLA
+        os._exit(128 + signum)  # exiting normally would wait for the computation still running in XLA
     return 0
 
 

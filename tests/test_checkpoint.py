@@ -205,9 +205,11 @@ def test_tensorboard_events_are_written_beside_metrics(finished_run):
     assert {"episode_return", "loss", "option_entropy"} <= tags
 
 
-def test_a_second_sigint_stops_a_long_chunk_at_once_and_keeps_the_last_checkpoint(tmp_path):
-    """Two chunks of 164k steps (~6 s each on 2 cores); the second Ctrl-C arrives early in
-    the second chunk and must end the process long before that chunk could finish."""
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
+def test_a_second_stop_signal_stops_a_long_chunk_at_once_and_keeps_the_last_checkpoint(tmp_path, stop):
+    """Two chunks of 164k steps (~6 s each on 2 cores); the second Ctrl-C (or a scheduler's
+    second SIGTERM) arrives early in the second chunk and must end the process long before that
+    chunk could finish."""
     out = tmp_path / "run"
     args = ["--env", "point_goals", "--total-steps", "327680", "--num-envs", "64", "--unroll-length", "16",
             "--num-minibatches", "2", "--num-epochs", "1", "--iterations-per-chunk", "160", "--no-progress",
@@ -216,14 +218,14 @@ def test_a_second_sigint_stops_a_long_chunk_at_once_and_keeps_the_last_checkpoin
     first_chunk_s = 163_840 / json.loads(metrics.read_text().splitlines()[0])["sps"]
     while time.time() < deadline and checkpoint.available_steps(out) != [163_840]:
         time.sleep(0.1)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(stop)
     time.sleep(0.5)
     t_second = time.time()
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(stop)
     _, stderr = proc.communicate(timeout=120)
     stopped_after_s = time.time() - t_second
-    assert proc.returncode == 130, stderr
-    assert "stopped at once by a second SIGINT" in stderr and f"--resume {out}" in stderr, stderr
+    assert proc.returncode == 128 + stop, stderr
+    assert f"stopped at once by a second {stop.name}" in stderr and f"--resume {out}" in stderr, stderr
     assert stopped_after_s < 0.5 * first_chunk_s, (stopped_after_s, first_chunk_s)
     assert checkpoint.available_steps(out) == [163_840]  # the first chunk's, intact
     assert metrics.read_text().count("\n") == 1
