@@ -319,6 +319,10 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
         authors = AUTHORS[task]["o2v"] / AUTHORS[task]["ppo"]
         devices = ", ".join(sorted({r["device"] for r in record["pairs"].values() if r["task"] == task}))
         lines.append(f"| {task} | " + " | ".join(cells) + f" | {fmt(here, 2)} | {authors:.2f} | {devices} |")
+    lines += ["", "![learning curves, mean over seeds](results/mujoco_1m_curves.png)", "",
+              "(Mean over seeds of the training-episode return at each log point, every 32,768 steps, "
+              "where episodes ended. On the tasks without early termination every env ends its 1,000-step "
+              "episode on the same step, so the GPU rows (256 envs x 32 steps) have a point only every ~260k steps.)"]
     counts = record.get("param_counts", {})
     if counts:
         lines += ["", "Parameters per agent (this engine's networks, the paper's sizes: K=4, d=40, 64-64):", "",
