@@ -13,6 +13,7 @@ UPDATE_MODES = ("joint", "alternating")
 UPDATE_CARRIES = ("flat", "tree")
 ACTIVATIONS = ("tanh", "relu", "swish")
 KERNEL_INITS = ("orthogonal", "lecun_uniform")  # the baselines' MLPs; o2v keeps Flax's LeCun normal
+O2V_INITS = ("lecun_normal", "orthogonal")  # o2v's decoder, critic and option heads
 
 
 class HParams(flax.struct.PyTreeNode):
@@ -77,6 +78,9 @@ class TrainConfig:
     """PPO: std from the policy network (True, also Brax's tanh-normal) or one learned parameter per action dim."""
     kernel_init: str = "orthogonal"
     """Baselines' MLP weights: 'orthogonal' (gain sqrt 2, policy outputs 0.01) or Brax's 'lecun_uniform'."""
+    o2v_init: str = "lecun_normal"
+    """O2V's decoder, critic and option-logit heads: Flax's LeCun normal, or the baselines' orthogonal
+    (gain sqrt 2 on hidden layers, 0.01 on the action and option heads, 1 on Q_O); the encoder keeps Flax's."""
     first_option_hidden: int = 64
     """Hidden width of the first-step option head P(o_0 | s_0)."""
     dropout: float = 0.0
@@ -248,6 +252,8 @@ def validate(config: TrainConfig) -> None:
     if config.kernel_init != "orthogonal" and config.algo == "o2v":
         raise ConfigError(f"kernel_init {config.kernel_init!r} applies to the baselines' MLPs; o2v's layers keep "
                           "Flax's LeCun-normal init")
+    if config.o2v_init not in O2V_INITS:
+        raise ConfigError(f"unknown o2v_init {config.o2v_init!r}; valid: {', '.join(O2V_INITS)}")
     if config.actor_activation not in ("",) + ACTIVATIONS:
         raise ConfigError(f"unknown actor_activation {config.actor_activation!r}; valid: {', '.join(ACTIVATIONS)}")
     if config.gae_horizon < 0 or (config.gae_horizon and config.unroll_length % config.gae_horizon):

@@ -11,7 +11,7 @@ import sys
 import time
 from dataclasses import replace
 
-from o2v_jax.config import ACTIVATIONS, ADVANTAGES, KERNEL_INITS, UPDATE_MODES, ConfigError, TrainConfig, validate
+from o2v_jax.config import ACTIVATIONS, ADVANTAGES, KERNEL_INITS, O2V_INITS, UPDATE_MODES, ConfigError, TrainConfig, validate
 
 # flag -> TrainConfig field (None: same name with dashes)
 _CONFIG_FLAGS = {
@@ -44,9 +44,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--critic-hidden", default=None, help="critic hidden widths, comma-separated")
     p.add_argument("--critic-activation", choices=ACTIVATIONS, default=None)
     p.add_argument("--actor-activation", choices=ACTIVATIONS, default=None,
-                   help="policy activation (default: relu for o2v's decoder, tanh for the baselines)")
+                   help="policy activation (default tanh, o2v's decoder too; the authors' o2v decoder used relu)")
     p.add_argument("--squash-actions", action="store_true", help="baselines: Brax's tanh-Gaussian policy")
     p.add_argument("--kernel-init", choices=KERNEL_INITS, default=None, help="baselines' MLP weight init")
+    p.add_argument("--o2v-init", choices=O2V_INITS, default=None,
+                   help="o2v's decoder, critic and option heads: Flax's lecun_normal (default) or the baselines' orthogonal")
     p.add_argument("--update-mode", choices=UPDATE_MODES, default=None)
     p.add_argument("--no-detach-embeddings", action="store_true", help="let decoder/critic gradients reach the embeddings")
     p.add_argument("--no-bootstrap-truncation", action="store_true", help="treat time limits as terminal (authors)")
@@ -129,6 +131,8 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
         changes["squash_actions"] = True
     if args.kernel_init is not None:
         changes["kernel_init"] = args.kernel_init
+    if args.o2v_init is not None:
+        changes["o2v_init"] = args.o2v_init
     if args.update_mode is not None:
         changes["update_mode"] = args.update_mode
     if args.no_detach_embeddings:

@@ -4,6 +4,7 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from absl.testing import parameterized
 
 from o2v_jax.agents.base import Minibatch
@@ -188,3 +189,34 @@ def test_max_action_std_bounds_the_decoder_std_only_where_it_exceeds_the_bound()
     assert float(std_free.max()) > 0.7  # the unbounded head does exceed it on these inputs
     np.testing.assert_allclose(std_capped, np.minimum(std_free, 0.7), rtol=1e-6)
     assert float(std_capped.min()) < 0.7  # and leaves the rest alone
+
+
+def test_orthogonal_head_init_is_the_baselines_and_leaves_the_encoder_alone():
+    """o2v_init="orthogonal": the decoder, critic and option heads get the baselines' init
+    (orthonormal columns times sqrt 2 on hidden layers, 0.01 on the policy heads, 1 on Q_O),
+    zero biases; every other parameter (encoder, embeddings) is the default's, bit for bit."""
+    _, default = make()
+    _, orth = make(o2v_init="orthogonal")
+    d, o = default["params"], orth["params"]
+    gains = {"decoder_0": np.sqrt(2), "decoder_1": np.sqrt(2), "critic_0": np.sqrt(2), "critic_1": np.sqrt(2),
+             "first_hidden": np.sqrt(2), "mean_head": 0.01, "std_head": 0.01, "option_head": 0.01,
+             "first_head": 0.01, "q_head": 1.0}
+    for name, gain in gains.items():
+        w = np.asarray(o[name]["kernel"], np.float64)
+        small = min(w.shape)
+        gram = w.T @ w if w.shape[0] >= w.shape[1] else w @ w.T
+        np.testing.assert_allclose(gram, gain**2 * np.eye(small), atol=1e-5 * max(1.0, gain**2), err_msg=name)
+        assert not np.allclose(w, d[name]["kernel"]), name
+        np.testing.assert_array_equal(o[name]["bias"], 0.0)
+    for name in set(d) - set(gains):
+        chex.assert_trees_all_equal(o[name], d[name])
+    # The default decoder's kernels are not orthogonal (Flax's LeCun normal).
+    w = np.asarray(d["decoder_1"]["kernel"], np.float64)
+    assert np.abs(w.T @ w - np.diag(np.diag(w.T @ w))).max() > 1e-2
+
+
+def test_unknown_o2v_init_is_refused_before_any_compile():
+    from o2v_jax.config import ConfigError, validate
+
+    with pytest.raises(ConfigError, match="o2v_init"):
+        validate(TrainConfig(env="point_goals", o2v_init="xavier"))

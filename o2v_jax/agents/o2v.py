@@ -8,6 +8,7 @@ from Vbar[s_{t+1}, o_t].
 """
 
 import functools
+import math
 from dataclasses import dataclass
 
 import flax.linen as nn
@@ -79,9 +80,14 @@ class O2VNetwork(nn.Module):
     dropout: float = 0.0
     max_action_std: float = 0.0
     detach_embeddings: bool = True
+    head_init: str = "lecun_normal"  # or "orthogonal": the baselines' init on the decoder, critic and option heads
 
     def setup(self):
         d, k = self.embed_dim, self.num_options
+        if self.head_init == "orthogonal":  # as the baselines' MLPs (agents.common.MLP); the encoder keeps Flax's
+            hidden, policy_out, value_out = orthogonal(math.sqrt(2.0)), orthogonal(0.01), orthogonal(1.0)
+        else:
+            hidden = policy_out = value_out = nn.initializers.lecun_normal()
         self.option_embeddings = self.param("option_embeddings", orthogonal(), (k, d))
         self.state_token = nn.Dense(d, name="state_token")
         self.state_norm = nn.LayerNorm(name="state_norm")
@@ -94,14 +100,14 @@ class O2VNetwork(nn.Module):
         self.ff_dropout = nn.Dropout(self.dropout)
         self.ff_norm = nn.LayerNorm(name="ff_norm")
         self.out_norm = nn.LayerNorm(name="out_norm")
-        self.option_head = nn.Dense(k, name="option_head")
-        self.first_hidden = nn.Dense(self.first_option_hidden, name="first_hidden")
-        self.first_head = nn.Dense(k, name="first_head")
-        self.decoder = [nn.Dense(h, name=f"decoder_{i}") for i, h in enumerate(self.hidden)]
-        self.mean_head = nn.Dense(self.action_size, name="mean_head")
-        self.std_head = nn.Dense(self.action_size, name="std_head")
-        self.critic = [nn.Dense(h, name=f"critic_{i}") for i, h in enumerate(self.critic_hidden)]
-        self.q_head = nn.Dense(k, name="q_head")
+        self.option_head = nn.Dense(k, kernel_init=policy_out, name="option_head")
+        self.first_hidden = nn.Dense(self.first_option_hidden, kernel_init=hidden, name="first_hidden")
+        self.first_head = nn.Dense(k, kernel_init=policy_out, name="first_head")
+        self.decoder = [nn.Dense(h, kernel_init=hidden, name=f"decoder_{i}") for i, h in enumerate(self.hidden)]
+        self.mean_head = nn.Dense(self.action_size, kernel_init=policy_out, name="mean_head")
+        self.std_head = nn.Dense(self.action_size, kernel_init=policy_out, name="std_head")
+        self.critic = [nn.Dense(h, kernel_init=hidden, name=f"critic_{i}") for i, h in enumerate(self.critic_hidden)]
+        self.q_head = nn.Dense(k, kernel_init=value_out, name="q_head")
 
     def _embed(self, option: jax.Array, detach: bool) -> jax.Array:
         table = jax.lax.stop_gradient(self.option_embeddings) if detach else self.option_embeddings
@@ -269,5 +275,6 @@ def make_o2v_agent(config: TrainConfig, obs_size: int, action_size: int) -> O2VA
         dropout=config.dropout,
         max_action_std=config.max_action_std,
         detach_embeddings=config.detach_embeddings,
+        head_init=config.o2v_init,
     )
     return O2VAgent(network=network, obs_size=obs_size)
