@@ -12,7 +12,7 @@ from o2v_jax.gae import ADVANTAGES
 UPDATE_MODES = ("joint", "alternating")
 UPDATE_CARRIES = ("flat", "tree")
 ACTIVATIONS = ("tanh", "relu", "swish")
-KERNEL_INITS = ("orthogonal", "lecun_uniform")  # the baselines' MLPs; o2v keeps Flax's LeCun normal
+KERNEL_INITS = ("orthogonal", "lecun_uniform")  # the baselines' MLPs; o2v's layers: O2V_INITS
 O2V_INITS = ("lecun_normal", "orthogonal")  # o2v's decoder, critic and option heads
 
 
@@ -250,8 +250,8 @@ def validate(config: TrainConfig) -> None:
     if config.kernel_init not in KERNEL_INITS:
         raise ConfigError(f"unknown kernel_init {config.kernel_init!r}; valid: {', '.join(KERNEL_INITS)}")
     if config.kernel_init != "orthogonal" and config.algo == "o2v":
-        raise ConfigError(f"kernel_init {config.kernel_init!r} applies to the baselines' MLPs; o2v's layers keep "
-                          "Flax's LeCun-normal init")
+        raise ConfigError(f"kernel_init {config.kernel_init!r} applies to the baselines' MLPs; o2v's layers take "
+                          f"o2v_init ({', '.join(O2V_INITS)})")
     if config.o2v_init not in O2V_INITS:
         raise ConfigError(f"unknown o2v_init {config.o2v_init!r}; valid: {', '.join(O2V_INITS)}")
     if config.actor_activation not in ("",) + ACTIVATIONS:

@@ -111,10 +111,6 @@ class StopAtOnce(KeyboardInterrupt):
         super().__init__(signum)
         self.signum = signum
 
-    @property
-    def exit_code(self) -> int:
-        return 128 + self.signum
-
 
 class _StopFlag:
     """First SIGINT/SIGTERM asks the loop to stop after the chunk in flight; a second one of
