@@ -20,6 +20,8 @@ _CONFIG_FLAGS = {
     "ff_dim": int, "dropout": float, "iterations_per_chunk": int, "seed": int, "num_seeds": int,
     "gae_horizon": int, "max_action_std": float, "obs_clip": float,
 }
+# flags with choices that set the TrainConfig field of the same name
+_CHOICE_FLAGS = ("critic_activation", "actor_activation", "kernel_init", "o2v_init", "update_mode", "advantage")
 _HPARAM_FLAGS = {
     "lr": "learning_rate", "clip_eps": "clip_eps", "discount": "discount", "gae_lambda": "gae_lambda",
     "option_entropy": "option_entropy_coef", "action_entropy": "action_entropy_coef",
@@ -123,18 +125,11 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
             except ValueError:
                 flag = "--" + name.replace("_", "-")
                 raise ConfigError(f"{flag} must be comma-separated integers, got {text!r}") from None
-    if args.critic_activation is not None:
-        changes["critic_activation"] = args.critic_activation
-    if args.actor_activation is not None:
-        changes["actor_activation"] = args.actor_activation
+    for name in _CHOICE_FLAGS:
+        if getattr(args, name) is not None:
+            changes[name] = getattr(args, name)
     if args.squash_actions:
         changes["squash_actions"] = True
-    if args.kernel_init is not None:
-        changes["kernel_init"] = args.kernel_init
-    if args.o2v_init is not None:
-        changes["o2v_init"] = args.o2v_init
-    if args.update_mode is not None:
-        changes["update_mode"] = args.update_mode
     if args.no_detach_embeddings:
         changes["detach_embeddings"] = False
     if args.no_bootstrap_truncation:
@@ -145,8 +140,6 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
         changes["step_metrics"] = True
     if args.recompute_advantages is not None:
         changes["recompute_advantages"] = args.recompute_advantages
-    if args.advantage is not None:
-        changes["advantage"] = args.advantage
     for field in ("normalizer_first", "refresh_resets"):
         if getattr(args, field) is not None:
             changes[field] = getattr(args, field)
@@ -235,7 +228,7 @@ def main(argv=None) -> int:
         jax.config.update("jax_compilation_cache_dir", cache)
 
     from o2v_jax import sharding
-    from o2v_jax.run import NonFiniteError, RunInterrupted, RunOptions, check_options, train
+    from o2v_jax.run import NonFiniteError, RunInterrupted, RunOptions, StopAtOnce, check_options, train
 
     try:  # before anything asks JAX about devices
         distributed = sharding.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id)
@@ -263,9 +256,9 @@ def main(argv=None) -> int:
     except RunInterrupted as err:
         print(str(err), file=sys.stderr)
         return err.exit_code
-    except KeyboardInterrupt as err:  # the second Ctrl-C or SIGTERM (StopAtOnce), or one outside the loop
-        signum = getattr(err, "signum", signal.SIGINT)
-        cause = f"a second {signal.Signals(signum).name}" if hasattr(err, "signum") else "SIGINT"
+    except KeyboardInterrupt as err:  # the second Ctrl-C or SIGTERM (StopAtOnce), or a Ctrl-C outside the loop
+        signum = err.signum if isinstance(err, StopAtOnce) else signal.SIGINT
+        cause = f"a second {signal.Signals(signum).name}" if isinstance(err, StopAtOnce) else "SIGINT"
         resume = f"; resume with: python -m o2v_jax.train --resume {out}" if out else ""
         print(f"stopped at once by {cause}; the chunk in flight is not saved, the earlier "
               f"checkpoints are kept{resume}", file=sys.stderr)
