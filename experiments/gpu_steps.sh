@@ -1,8 +1,9 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP` from
-# the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else humanoidstandup.
+# the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else orth.
 # Each step fits one 600 s call; results land in $OUT (merge them here with `--merge FILE`).
 source experiments/gpu_env.sh || exit 1
 DEV=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1); echo "device: $DEV"
+python -m pip list 2>/dev/null | grep -i -E "^(jax|nvidia-cu)" > $OUT/pip-jax.txt
 STEP=${1:-auto}
 m1m() { timeout ${T:-560} python -m experiments.mujoco_1m --seeds 10 --out $OUT/$1.json --runs-dir /tmp/runs "${@:2}"; r=$?
         for d in /tmp/runs/*/; do n=$(basename "$d"); [ -f "$d/metrics.jsonl" ] && cp "$d/metrics.jsonl" "$OUT/$n.metrics.jsonl"; done; return $r; }
@@ -10,10 +11,9 @@ case "$STEP:$DEV" in
   auto:*H100*|parity:*)
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout 545 python -m benchmarks.brax_parity --seeds 3 --only ours --out $OUT/brax_parity.json ;;
-  auto:*|hsu:*) m1m hsu --tasks humanoidstandup --algos ppo dac ;;
+  hsu:*) m1m hsu --tasks humanoidstandup --algos ppo dac ;;
   hsu2:*) m1m hsu2 --tasks humanoidstandup --algos ppoc ahp ;;
-  hc:*) m1m hc --tasks halfcheetah --algos ppoc ahp ;;
-  orth:*) m1m orth --tasks halfcheetah walker2d --algos o2v --set o2v_init=orthogonal ;;
+  auto:*|orth:*) m1m orth --tasks halfcheetah walker2d --algos o2v --set o2v_init=orthogonal ;;
   hum:*) m1m hum --tasks humanoid --algos o2v ppo ;;
   hum2:*) m1m hum2 --tasks humanoid --algos dac ppoc ahp ;;
   tr:*) timeout 560 python -m experiments.transfer --pairs reacher cheetah --algos o2v dac --seeds 10 --out $OUT/t.json --runs-dir /tmp/truns ;;
