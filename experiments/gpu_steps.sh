@@ -13,7 +13,7 @@ case "$STEP:$DEV" in
     timeout 545 python -m benchmarks.brax_parity --seeds 3 --only ours --out $OUT/brax_parity.json ;;
   hsu:*) m1m hsu --tasks humanoidstandup --algos ppo dac ;;
   hsu2:*) m1m hsu2 --tasks humanoidstandup --algos ppoc ahp ;;
-  auto:*|orth:*) m1m orth --tasks halfcheetah walker2d --algos o2v --set o2v_init=orthogonal ;;
+  auto:*|orth:*) m1m orth --tasks halfcheetah humanoidstandup --algos o2v ;;  # their O2V rows predate the orthogonal init
   hum:*) m1m hum --tasks humanoid --algos o2v ppo ;;
   hum2:*) m1m hum2 --tasks humanoid --algos dac ppoc ahp ;;
   tr:*) timeout 560 python -m experiments.transfer --pairs reacher cheetah --algos o2v dac --seeds 10 --out $OUT/t.json --runs-dir /tmp/truns ;;

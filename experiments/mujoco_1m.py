@@ -144,6 +144,59 @@ def pair_key(task: str, algo: str, changes: tuple[str, ...] = ()) -> str:
     return " ".join((f"{task}/{algo}",) + tuple(sorted(changes)))
 
 
+def o2v_init_of(row: dict) -> str | None:
+    """The head init an O2V result row trained with (None for the other algos): its ablation's
+    `--set o2v_init=...`, its `o2v_init`, or for rows written before the field existed (sessions
+    1-20, when it was the default) Flax's LeCun normal."""
+    if row["algo"] != "o2v":
+        return None
+    for change in row.get("set", []):
+        if change.startswith("o2v_init="):
+            return change.split("=", 1)[1]
+    return row.get("o2v_init", "lecun_normal")
+
+
+def up_to_date(old: dict | None, config, device: str) -> bool:
+    """Whether a stored row answers this call: same device and seed count, at least the steps,
+    and for O2V the same head init (a row from before the orthogonal default is rerun)."""
+    return bool(old) and old["device"] == device and old["seeds"] == config.num_seeds \
+        and old["steps"] >= config.total_steps \
+        and o2v_init_of(old) == (config.o2v_init if config.algo == "o2v" else None)
+
+
+def ablation_base(record: dict, row: dict) -> dict | None:
+    """The protocol row an ablation changed one thing of: the task's row, or where the ablation
+    ran with another O2V init than that row (ablations from before the orthogonal default) the
+    row of its own init, now an `o2v_init=...` ablation itself. An init ablation's base is the
+    protocol row."""
+    base = record["pairs"].get(pair_key(row["task"], row["algo"]))
+    init = o2v_init_of(row)
+    if base is None or any(c.startswith("o2v_init=") for c in row.get("set", [])) or o2v_init_of(base) == init:
+        return base
+    return record.get("ablations", {}).get(pair_key(row["task"], row["algo"], (f"o2v_init={init}",)))
+
+
+def promote(record: dict, change: str) -> list[str]:
+    """The protocol's O2V init became `change` ('o2v_init=orthogonal'): each ablation row run with
+    it takes the place of its task's protocol row, which moves to the ablations under the init it
+    ran with, so no measured row is lost or relabelled wrongly. Returns the tasks promoted."""
+    field, _, value = change.partition("=")
+    if field != "o2v_init":
+        raise ValueError(f"--promote knows only o2v_init=VALUE (the one field rows record), got {change!r}")
+    ablations, done = record.setdefault("ablations", {}), []
+    for key in [k for k, r in ablations.items() if r.get("set") == [change]]:
+        row = ablations.pop(key)
+        protocol_key = pair_key(row["task"], row["algo"])
+        old = record["pairs"].get(protocol_key)
+        if old is not None:
+            old_init = o2v_init_of(old)
+            ablations[pair_key(old["task"], old["algo"], (f"o2v_init={old_init}",))] = dict(
+                old, set=[f"o2v_init={old_init}"], o2v_init=old_init)
+        record["pairs"][protocol_key] = dict({k: v for k, v in row.items() if k != "set"}, o2v_init=value)
+        done.append(row["task"])
+    return done
+
+
 def pair_config(task: str, algo: str, args):
     """The protocol's config for one pair, with the ablation's `--set` changes."""
     from o2v_jax import presets
@@ -179,6 +232,7 @@ def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
         "resumed_from_step": summary["resumed_from_step"],
         "compile_s": summary["compile_s"], "sps_train": summary["sps_train"],
         **({"set": sorted(args.set)} if args.set else {}),
+        **({"o2v_init": config.o2v_init} if algo == "o2v" else {}),
     }
 
 
@@ -314,11 +368,15 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
         cells = []
         for algo in ALGOS:
             s = row.get(algo)
-            cells.append("" if s is None else f"{fmt(s['mean'])} ± {fmt(s['se'])} ({s['n']})")
+            lecun = algo == "o2v" and o2v_init_of(record["pairs"][f"{task}/o2v"]) == "lecun_normal"
+            cells.append("" if s is None else f"{fmt(s['mean'])} ± {fmt(s['se'])} ({s['n']}){' †' if lecun else ''}")
         here = (row["o2v"]["mean"] / row["ppo"]["mean"]) if "o2v" in row and "ppo" in row and row["ppo"]["mean"] else None
         authors = AUTHORS[task]["o2v"] / AUTHORS[task]["ppo"]
         devices = ", ".join(sorted({r["device"] for r in record["pairs"].values() if r["task"] == task}))
         lines.append(f"| {task} | " + " | ".join(cells) + f" | {fmt(here, 2)} | {authors:.2f} | {devices} |")
+    if any(o2v_init_of(r) == "lecun_normal" for r in record["pairs"].values()):
+        lines += ["", "† O2V with Flax's LeCun-normal head init, the default before session 21 (now the "
+                  "baselines' orthogonal init, `o2v_init`); a rerun of the protocol replaces these rows."]
     lines += ["", "![learning curves, mean over seeds](results/mujoco_1m_curves.png)", "",
               "(Mean over seeds of the training-episode return at each log point, every 32,768 steps, "
               "where episodes ended. On the tasks without early termination every env ends its 1,000-step "
@@ -332,11 +390,15 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
             lines.append(f"| {task} | " + " | ".join(f"{c.get(a, 0):,}" for a in ALGOS) + f" | {fmt(ratio, 3)} |")
     ablations = record.get("ablations", {})
     if ablations:
-        lines += ["", "Ablations (`--set FIELD=VALUE`: the protocol with one config change), beside the protocol's row:",
+        lines += ["", "Ablations (`--set FIELD=VALUE`: the protocol with one config change), beside the protocol's row "
+                  "(for a † ablation the LeCun-init protocol row it changed):",
                   "", "| ablation | final return | eval | protocol row | device |", "|---|---|---|---|---|"]
         for key, r in ablations.items():
-            s, base = mean_se(r["final_return"]), summary.get(r["task"], {}).get(r["algo"])
+            s, base_row = mean_se(r["final_return"]), ablation_base(record, r)
+            base = None if base_row is None else mean_se(base_row["final_return"])
             base_cell = "" if base is None else f"{fmt(base['mean'])} ± {fmt(base['se'])} ({base['n']})"
+            if o2v_init_of(r) == "lecun_normal" and not any(c.startswith("o2v_init=") for c in r.get("set", [])):
+                key += " †"
             lines.append(f"| {key} | {fmt(s['mean'])} ± {fmt(s['se'])} ({s['n']}) | "
                          f"{fmt(mean_se(r['eval_return'])['mean'])} | {base_cell} | {r['device']} |")
     write_section(readme, "mujoco_1m", "\n".join(lines))
@@ -383,6 +445,9 @@ def main(argv=None) -> int:
     p.add_argument("--report", action="store_true", help="only rebuild the README table and plots")
     p.add_argument("--merge", nargs="+", metavar="FILE", default=None,
                    help="add the pairs of side files (other runs' --out) to --out, then rebuild the report")
+    p.add_argument("--promote", metavar="o2v_init=VALUE", default=None,
+                   help="the protocol's O2V init is now VALUE: its ablation rows replace the protocol's O2V "
+                        "rows, which move to the ablations, then rebuild the report")
     p.add_argument("--re-eval", action="store_true",
                    help="recompute the deterministic eval of pairs already run, from their run directories")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -415,7 +480,14 @@ def main(argv=None) -> int:
         if not merge_files(record, args.merge):
             return 2
         save(record, out)
-    if args.report or args.merge:
+    if args.promote:
+        try:
+            print("promoted:", ", ".join(promote(record, args.promote)) or "nothing", flush=True)
+        except ValueError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        save(record, out)
+    if args.report or args.merge or args.promote:
         report(record, readme, plots)
         return 0
     from o2v_jax import presets
@@ -450,8 +522,7 @@ def main(argv=None) -> int:
     for task in args.tasks:
         for algo in args.algos:
             key = pair_key(task, algo, changes)
-            old = table.get(key)
-            if old and old["device"] == device and old["seeds"] == args.seeds and old["steps"] >= args.steps:
+            if up_to_date(table.get(key), pair_config(task, algo, args), device):
                 print(f"{key}: already in {out}, skipped", flush=True)
                 continue
             try:

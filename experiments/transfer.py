@@ -21,7 +21,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from experiments.mujoco_1m import (cut_off, final_returns, fmt, mean_curve, mean_se, merge_files,
+from experiments.mujoco_1m import (cut_off, final_returns, fmt, mean_curve, mean_se, merge_files, o2v_init_of,
                                    train_or_resume, write_record, write_section)
 
 HERE = Path(__file__).parent
@@ -96,6 +96,7 @@ def run_pair(pair: str, algo: str, args) -> dict:
                   [[r["episode_return_per_seed"][s] for r in records] for s in range(args.seeds)]},
         "wall_s": round(time.perf_counter() - t0, 1), "sps_train": summary["sps_train"],
         "resumed_from_step": summary["resumed_from_step"],
+        **({"o2v_init": config.o2v_init} if algo == "o2v" else {}),
     }
 
 
@@ -106,7 +107,8 @@ def summarize(pairs: dict) -> dict:
         out.setdefault(r["pair"], {})[key] = {"algo": r["algo"], "task1": mean_se(r["task1_return"])["mean"],
                                               "task2": mean_se(r["task2_return"])["mean"],
                                               "task2_se": mean_se(r["task2_return"])["se"], "n": r["seeds"],
-                                              "num_envs": r.get("num_envs"), "device": r["device"]}
+                                              "num_envs": r.get("num_envs"), "device": r["device"],
+                                              **({"o2v_init": o2v_init_of(r)} if r["algo"] == "o2v" else {})}
     return out
 
 
@@ -126,7 +128,11 @@ def report(record: dict) -> str:
             a = AUTHORS.get(pair, {}).get(s["algo"])
             envs = f", {s['num_envs']} envs" if s.get("num_envs") else ""
             lines.append(f"| {pair} | {algo} | {fmt(s['task1'])} -> {fmt(s['task2'])} ± {fmt(s['task2_se'])} "
-                         f"(n={s['n']}{envs}) | {s.get('device', '')} | {'' if a is None else f'{a[0]} -> {a[1]}'} |")
+                         f"(n={s['n']}{envs}){' †' if s.get('o2v_init') == 'lecun_normal' else ''} | {s.get('device', '')} | "
+                         f"{'' if a is None else f'{a[0]} -> {a[1]}'} |")
+    if any(s.get("o2v_init") == "lecun_normal" for algos in summarize(record["pairs"]).values() for s in algos.values()):
+        lines += ["", "† O2V with Flax's LeCun-normal head init, the default before session 21 (now the "
+                  "baselines' orthogonal init, `o2v_init`); a rerun replaces these rows."]
     return "\n".join(lines)
 
 
@@ -204,8 +210,10 @@ def main(argv=None) -> int:
             for algo in args.algos:
                 key = row_key(pair, algo, args.freeze_embeddings, args.max_action_std, device)
                 old = record["pairs"].get(key)
+                config = transfer_config(pair, algo, args)
                 if (old and old["device"] == device and old["seeds"] == args.seeds
-                        and old.get("num_envs", args.num_envs) == args.num_envs):
+                        and old.get("num_envs", args.num_envs) == args.num_envs
+                        and o2v_init_of(old) == (config.o2v_init if algo == "o2v" else None)):
                     print(f"{key}: already in {out}, skipped", flush=True)
                     continue
                 try:

@@ -13,7 +13,7 @@ UPDATE_MODES = ("joint", "alternating")
 UPDATE_CARRIES = ("flat", "tree")
 ACTIVATIONS = ("tanh", "relu", "swish")
 KERNEL_INITS = ("orthogonal", "lecun_uniform")  # the baselines' MLPs; o2v's layers: O2V_INITS
-O2V_INITS = ("lecun_normal", "orthogonal")  # o2v's decoder, critic and option heads
+O2V_INITS = ("orthogonal", "lecun_normal")  # o2v's decoder, critic and option heads
 
 
 class HParams(flax.struct.PyTreeNode):
@@ -78,9 +78,10 @@ class TrainConfig:
     """PPO: std from the policy network (True, also Brax's tanh-normal) or one learned parameter per action dim."""
     kernel_init: str = "orthogonal"
     """Baselines' MLP weights: 'orthogonal' (gain sqrt 2, policy outputs 0.01) or Brax's 'lecun_uniform'."""
-    o2v_init: str = "lecun_normal"
-    """O2V's decoder, critic and option-logit heads: Flax's LeCun normal, or the baselines' orthogonal
-    (gain sqrt 2 on hidden layers, 0.01 on the action and option heads, 1 on Q_O); the encoder keeps Flax's."""
+    o2v_init: str = "orthogonal"
+    """O2V's decoder, critic and option-logit heads: the baselines' orthogonal (gain sqrt 2 on hidden
+    layers, 0.01 on the action and option heads, 1 on Q_O) or Flax's LeCun normal (before session 21);
+    the encoder keeps Flax's."""
     first_option_hidden: int = 64
     """Hidden width of the first-step option head P(o_0 | s_0)."""
     dropout: float = 0.0

@@ -50,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--squash-actions", action="store_true", help="baselines: Brax's tanh-Gaussian policy")
     p.add_argument("--kernel-init", choices=KERNEL_INITS, default=None, help="baselines' MLP weight init")
     p.add_argument("--o2v-init", choices=O2V_INITS, default=None,
-                   help="o2v's decoder, critic and option heads: Flax's lecun_normal (default) or the baselines' orthogonal")
+                   help="o2v's decoder, critic and option heads: the baselines' orthogonal (default) or Flax's lecun_normal")
     p.add_argument("--update-mode", choices=UPDATE_MODES, default=None)
     p.add_argument("--no-detach-embeddings", action="store_true", help="let decoder/critic gradients reach the embeddings")
     p.add_argument("--no-bootstrap-truncation", action="store_true", help="treat time limits as terminal (authors)")

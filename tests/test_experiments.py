@@ -1,6 +1,7 @@
 """The reproduction script's statistics, against hand-computed values."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -126,9 +127,9 @@ def test_mujoco_1m_set_runs_an_ablation_beside_the_protocol_row_not_in_its_place
         return {"task": task, "algo": algo, "seeds": args.seeds, "steps": args.steps, "device": "cpu",
                 "final_return": [30.0, 50.0], "eval_return": [60.0, 60.0], "steps_to_90pct": [None, None],
                 "params": 10, "curve": {"step": [1], "return_per_seed": [[30.0], [50.0]]}, "wall_s": 1.0,
-                "sps_train": 1.0, "set": sorted(args.set)}
+                "sps_train": 1.0, "set": sorted(args.set), "o2v_init": "orthogonal"}
 
-    protocol_row = {"task": "hopper", "algo": "o2v", "seeds": 2, "steps": 10 ** 6, "device": "cpu",
+    protocol_row = {"task": "hopper", "algo": "o2v", "seeds": 2, "steps": 10 ** 6, "device": "cpu", "o2v_init": "orthogonal",
                     "final_return": [10.0, 20.0], "eval_return": [15.0, 15.0], "steps_to_90pct": [None, None],
                     "params": 10, "curve": {"step": [1], "return_per_seed": [[10.0], [20.0]]}}
     out = tmp_path / "m.json"
@@ -146,6 +147,55 @@ def test_mujoco_1m_set_runs_an_ablation_beside_the_protocol_row_not_in_its_place
     assert list(record["ablations"]) == ["hopper/o2v max_action_std=1 num_epochs=5"]
     table = (tmp_path / "m.md").read_text()
     assert "| hopper/o2v max_action_std=1 num_epochs=5 | 40.0 ± 10.0 (2) | 60.0 | 15.0 ± 5.0 (2) | cpu |" in table
+
+
+def _row(task, algo, finals, **extra):
+    return {"task": task, "algo": algo, "seeds": len(finals), "steps": 10 ** 6, "device": "cpu",
+            "final_return": finals, "eval_return": finals, "steps_to_90pct": [None] * len(finals), "params": 10,
+            "curve": {"step": [1], "return_per_seed": [[f] for f in finals]}, **extra}
+
+
+def test_promote_makes_the_new_init_rows_the_protocol_and_keeps_the_old_ones_as_ablations(tmp_path, capsys):
+    """`--promote o2v_init=orthogonal` after the default changed: the orthogonal ablation becomes
+    the task's O2V row, the LeCun row it replaces becomes the `o2v_init=lecun_normal` ablation,
+    other algos and other ablations stay; an older ablation is shown beside the row of its own
+    init, the init ablation beside the protocol row; a row the default no longer describes is
+    marked and is not taken as up to date."""
+    from experiments import mujoco_1m
+    from o2v_jax import presets
+
+    lecun = _row("hopper", "o2v", [10.0, 20.0])  # written before rows recorded their init
+    orth = _row("hopper", "o2v", [30.0, 50.0], set=["o2v_init=orthogonal"])
+    old_dropout = _row("hopper", "o2v", [12.0, 12.0], set=["dropout=0.2"])
+    ppo = _row("hopper", "ppo", [40.0, 40.0])
+    out = tmp_path / "m.json"
+    out.write_text(json.dumps({"pairs": {"hopper/o2v": lecun, "hopper/ppo": ppo, "halfcheetah/o2v":
+                                         _row("halfcheetah", "o2v", [7.0])},
+                               "ablations": {"hopper/o2v o2v_init=orthogonal": orth,
+                                             "hopper/o2v dropout=0.2": old_dropout}, "param_counts": {}}))
+    config = replace(presets.paper("hopper", "o2v", 64), num_seeds=2)
+    assert config.o2v_init == "orthogonal"
+    assert not mujoco_1m.up_to_date(lecun, config, "cpu")  # the protocol's row is rerun, not skipped
+    assert mujoco_1m.up_to_date(dict(lecun, o2v_init="orthogonal"), config, "cpu")
+    assert mujoco_1m.up_to_date(ppo, replace(config, algo="ppo"), "cpu")
+
+    assert mujoco_1m.main(["--out", str(out), "--promote", "o2v_init=orthogonal"]) == 0
+    assert "promoted: hopper" in capsys.readouterr().out
+    record = json.loads(out.read_text())
+    new = record["pairs"]["hopper/o2v"]
+    assert new["final_return"] == [30.0, 50.0] and new["o2v_init"] == "orthogonal" and "set" not in new
+    assert record["pairs"]["hopper/ppo"] == ppo
+    assert sorted(record["ablations"]) == ["hopper/o2v dropout=0.2", "hopper/o2v o2v_init=lecun_normal"]
+    moved = record["ablations"]["hopper/o2v o2v_init=lecun_normal"]
+    assert moved["final_return"] == [10.0, 20.0] and mujoco_1m.o2v_init_of(moved) == "lecun_normal"
+    assert record["summary"]["hopper"]["o2v"]["mean"] == 40.0
+    table = (tmp_path / "m.md").read_text()
+    assert "| hopper/o2v o2v_init=lecun_normal | 15.0 ± 5.0 (2) | 15.0 | 40.0 ± 10.0 (2) | cpu |" in table
+    assert "| hopper/o2v dropout=0.2 † | 12.0 ± 0.0 (2) | 12.0 | 15.0 ± 5.0 (2) | cpu |" in table
+    assert "| halfcheetah | 7.0 ± — (1) † |" in table and "| hopper | 40.0 ± 10.0 (2) | 40.0" in table
+
+    assert mujoco_1m.main(["--out", str(out), "--promote", "dropout=0.2"]) == 2
+    assert "only o2v_init" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("change, message", [("nope=1", "--set takes FIELD=VALUE"),
@@ -217,11 +267,11 @@ def test_transfer_summary_and_report_table():
     from experiments.transfer import report, summarize
 
     row = {"freeze_embeddings": False, "device": "cpu"}
-    pairs = {"cartpole/o2v": dict(row, pair="cartpole", algo="o2v", seeds=2,
+    pairs = {"cartpole/o2v": dict(row, pair="cartpole", algo="o2v", seeds=2, o2v_init="orthogonal",
                                   task1_return=[800.0, 900.0], task2_return=[100.0, 300.0]),
              "cartpole/o2v+frozen": dict(row, pair="cartpole", algo="o2v", freeze_embeddings=True, seeds=1,
                                          task1_return=[850.0], task2_return=[50.0]),
-             "cartpole/o2v+std1": dict(row, pair="cartpole", algo="o2v", max_action_std=1.0, seeds=1,
+             "cartpole/o2v+std1": dict(row, pair="cartpole", algo="o2v", max_action_std=1.0, seeds=1, o2v_init="orthogonal",
                                        task1_return=[700.0], task2_return=[600.0]),
              "fish/dac": dict(row, pair="fish", algo="dac", seeds=1, num_envs=64,
                               task1_return=[500.0], task2_return=[400.0]),
@@ -235,7 +285,8 @@ def test_transfer_summary_and_report_table():
     assert summary["cartpole"]["o2v+std1"]["algo"] == "o2v"  # the authors' column is looked up by it
     table = report({"device": "cpu", "pairs": pairs})
     assert "| cartpole | o2v | 850.0 -> 200.0 ± 100.0 (n=2) | cpu | 857.9 -> 966.2 |" in table
-    assert "| cartpole | o2v+frozen | 850.0 -> 50.0 ± — (n=1) | cpu |" in table
+    # A row from before the orthogonal default (no o2v_init) is marked, and the mark explained.
+    assert "| cartpole | o2v+frozen | 850.0 -> 50.0 ± — (n=1) † | cpu |" in table and "† O2V with Flax's" in table
     assert "| cartpole | o2v+std1 | 700.0 -> 600.0 ± — (n=1) | cpu | 857.9 -> 966.2 |" in table
     assert "| fish | dac | 500.0 -> 400.0 ± — (n=1, 64 envs) | cpu | 670.5 -> 503.9 |" in table  # envs per seed shown
     assert "| fish | dac@gpu | 650.0 -> 500.0 ± 0.0 (n=2, 256 envs) | NVIDIA H100 | 670.5 -> 503.9 |" in table

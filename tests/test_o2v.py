@@ -192,12 +192,13 @@ def test_max_action_std_bounds_the_decoder_std_only_where_it_exceeds_the_bound()
 
 
 def test_orthogonal_head_init_is_the_baselines_and_leaves_the_encoder_alone():
-    """o2v_init="orthogonal": the decoder, critic and option heads get the baselines' init
-    (orthonormal columns times sqrt 2 on hidden layers, 0.01 on the policy heads, 1 on Q_O),
-    zero biases; every other parameter (encoder, embeddings) is the default's, bit for bit."""
-    _, default = make()
-    _, orth = make(o2v_init="orthogonal")
-    d, o = default["params"], orth["params"]
+    """The default o2v_init="orthogonal": the decoder, critic and option heads get the baselines'
+    init (orthonormal columns times sqrt 2 on hidden layers, 0.01 on the policy heads, 1 on Q_O),
+    zero biases; every other parameter (encoder, embeddings) is the same as under "lecun_normal"
+    (the init before session 21), bit for bit."""
+    _, orth = make()
+    _, lecun = make(o2v_init="lecun_normal")
+    d, o = lecun["params"], orth["params"]
     gains = {"decoder_0": np.sqrt(2), "decoder_1": np.sqrt(2), "critic_0": np.sqrt(2), "critic_1": np.sqrt(2),
              "first_hidden": np.sqrt(2), "mean_head": 0.01, "std_head": 0.01, "option_head": 0.01,
              "first_head": 0.01, "q_head": 1.0}
@@ -210,7 +211,7 @@ def test_orthogonal_head_init_is_the_baselines_and_leaves_the_encoder_alone():
         np.testing.assert_array_equal(o[name]["bias"], 0.0)
     for name in set(d) - set(gains):
         chex.assert_trees_all_equal(o[name], d[name])
-    # The default decoder's kernels are not orthogonal (Flax's LeCun normal).
+    # LeCun normal's decoder kernels are not orthogonal.
     w = np.asarray(d["decoder_1"]["kernel"], np.float64)
     assert np.abs(w.T @ w - np.diag(np.diag(w.T @ w))).max() > 1e-2
 

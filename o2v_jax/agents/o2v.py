@@ -80,7 +80,7 @@ class O2VNetwork(nn.Module):
     dropout: float = 0.0
     max_action_std: float = 0.0
     detach_embeddings: bool = True
-    head_init: str = "lecun_normal"  # or "orthogonal": the baselines' init on the decoder, critic and option heads
+    head_init: str = "orthogonal"  # the baselines' init on the decoder, critic and option heads; or "lecun_normal"
 
     def setup(self):
         d, k = self.embed_dim, self.num_options
