@@ -165,21 +165,22 @@ def up_to_date(old: dict | None, config, device: str) -> bool:
 
 
 def ablation_base(record: dict, row: dict) -> dict | None:
-    """The protocol row an ablation changed one thing of: the task's row, or where the ablation
-    ran with another O2V init than that row (ablations from before the orthogonal default) the
-    row of its own init, now an `o2v_init=...` ablation itself. An init ablation's base is the
-    protocol row."""
-    base = record["pairs"].get(pair_key(row["task"], row["algo"]))
-    init = o2v_init_of(row)
-    if base is None or any(c.startswith("o2v_init=") for c in row.get("set", [])) or o2v_init_of(base) == init:
-        return base
-    return record.get("ablations", {}).get(pair_key(row["task"], row["algo"], (f"o2v_init={init}",)))
+    """The protocol row an ablation changed one thing of: the task's row; for an ablation that
+    also names an O2V init (`... o2v_init=lecun_normal`: run before the orthogonal default) the
+    row of that init alone, itself an ablation. A pure init ablation's base is the protocol row."""
+    changes = row.get("set", [])
+    inits = [c for c in changes if c.startswith("o2v_init=")]
+    if inits and len(changes) > len(inits):
+        return record.get("ablations", {}).get(pair_key(row["task"], row["algo"], tuple(inits)))
+    return record["pairs"].get(pair_key(row["task"], row["algo"]))
 
 
 def promote(record: dict, change: str) -> list[str]:
     """The protocol's O2V init became `change` ('o2v_init=orthogonal'): each ablation row run with
     it takes the place of its task's protocol row, which moves to the ablations under the init it
-    ran with, so no measured row is lost or relabelled wrongly. Returns the tasks promoted."""
+    ran with, and every other O2V ablation of another init gets that init in its key and `set`
+    ('swimmer/o2v dropout=0.2 o2v_init=lecun_normal'), so no measured row is lost or read as the
+    new protocol's. Returns the tasks promoted."""
     field, _, value = change.partition("=")
     if field != "o2v_init":
         raise ValueError(f"--promote knows only o2v_init=VALUE (the one field rows record), got {change!r}")
@@ -194,6 +195,17 @@ def promote(record: dict, change: str) -> list[str]:
                 old, set=[f"o2v_init={old_init}"], o2v_init=old_init)
         record["pairs"][protocol_key] = dict({k: v for k, v in row.items() if k != "set"}, o2v_init=value)
         done.append(row["task"])
+    for key in list(ablations):
+        row = ablations[key]
+        changes = row.get("set") or key.split(" ")[1:]  # the oldest rows name their changes only in the key
+        init = o2v_init_of(dict(row, set=changes))
+        if init is None or init == value or any(c.startswith("o2v_init=") for c in changes):
+            continue
+        changes = tuple(sorted(changes + [f"o2v_init={init}"]))
+        new_key = pair_key(row["task"], row["algo"], changes)
+        if new_key in ablations:
+            raise ValueError(f"--promote would overwrite the ablation {new_key!r} with {key!r}; nothing written")
+        ablations[new_key] = dict(ablations.pop(key), set=list(changes), o2v_init=init)
     return done
 
 
@@ -391,14 +403,12 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
     ablations = record.get("ablations", {})
     if ablations:
         lines += ["", "Ablations (`--set FIELD=VALUE`: the protocol with one config change), beside the protocol's row "
-                  "(for a † ablation the LeCun-init protocol row it changed):",
+                  "(for one that also names an `o2v_init`, the row of that init, which it changed one thing of):",
                   "", "| ablation | final return | eval | protocol row | device |", "|---|---|---|---|---|"]
         for key, r in ablations.items():
             s, base_row = mean_se(r["final_return"]), ablation_base(record, r)
             base = None if base_row is None else mean_se(base_row["final_return"])
             base_cell = "" if base is None else f"{fmt(base['mean'])} ± {fmt(base['se'])} ({base['n']})"
-            if o2v_init_of(r) == "lecun_normal" and not any(c.startswith("o2v_init=") for c in r.get("set", [])):
-                key += " †"
             lines.append(f"| {key} | {fmt(s['mean'])} ± {fmt(s['se'])} ({s['n']}) | "
                          f"{fmt(mean_se(r['eval_return'])['mean'])} | {base_cell} | {r['device']} |")
     write_section(readme, "mujoco_1m", "\n".join(lines))

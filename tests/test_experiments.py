@@ -158,15 +158,15 @@ def _row(task, algo, finals, **extra):
 def test_promote_makes_the_new_init_rows_the_protocol_and_keeps_the_old_ones_as_ablations(tmp_path, capsys):
     """`--promote o2v_init=orthogonal` after the default changed: the orthogonal ablation becomes
     the task's O2V row, the LeCun row it replaces becomes the `o2v_init=lecun_normal` ablation,
-    other algos and other ablations stay; an older ablation is shown beside the row of its own
-    init, the init ablation beside the protocol row; a row the default no longer describes is
-    marked and is not taken as up to date."""
+    other algos stay, an older ablation gets its init in its key and is shown beside the row of
+    that init, the init ablation beside the protocol row; a protocol row the default no longer
+    describes is marked and is not taken as up to date."""
     from experiments import mujoco_1m
     from o2v_jax import presets
 
     lecun = _row("hopper", "o2v", [10.0, 20.0])  # written before rows recorded their init
     orth = _row("hopper", "o2v", [30.0, 50.0], set=["o2v_init=orthogonal"])
-    old_dropout = _row("hopper", "o2v", [12.0, 12.0], set=["dropout=0.2"])
+    old_dropout = _row("hopper", "o2v", [12.0, 12.0])  # the oldest rows name their change only in the key
     ppo = _row("hopper", "ppo", [40.0, 40.0])
     out = tmp_path / "m.json"
     out.write_text(json.dumps({"pairs": {"hopper/o2v": lecun, "hopper/ppo": ppo, "halfcheetah/o2v":
@@ -185,13 +185,17 @@ def test_promote_makes_the_new_init_rows_the_protocol_and_keeps_the_old_ones_as_
     new = record["pairs"]["hopper/o2v"]
     assert new["final_return"] == [30.0, 50.0] and new["o2v_init"] == "orthogonal" and "set" not in new
     assert record["pairs"]["hopper/ppo"] == ppo
-    assert sorted(record["ablations"]) == ["hopper/o2v dropout=0.2", "hopper/o2v o2v_init=lecun_normal"]
+    assert sorted(record["ablations"]) == ["hopper/o2v dropout=0.2 o2v_init=lecun_normal",
+                                           "hopper/o2v o2v_init=lecun_normal"]
+    assert record["ablations"]["hopper/o2v dropout=0.2 o2v_init=lecun_normal"]["set"] == [
+        "dropout=0.2", "o2v_init=lecun_normal"]
     moved = record["ablations"]["hopper/o2v o2v_init=lecun_normal"]
     assert moved["final_return"] == [10.0, 20.0] and mujoco_1m.o2v_init_of(moved) == "lecun_normal"
     assert record["summary"]["hopper"]["o2v"]["mean"] == 40.0
     table = (tmp_path / "m.md").read_text()
     assert "| hopper/o2v o2v_init=lecun_normal | 15.0 ± 5.0 (2) | 15.0 | 40.0 ± 10.0 (2) | cpu |" in table
-    assert "| hopper/o2v dropout=0.2 † | 12.0 ± 0.0 (2) | 12.0 | 15.0 ± 5.0 (2) | cpu |" in table
+    # The older ablation sits beside the LeCun row it changed, not the new protocol row.
+    assert "| hopper/o2v dropout=0.2 o2v_init=lecun_normal | 12.0 ± 0.0 (2) | 12.0 | 15.0 ± 5.0 (2) | cpu |" in table
     assert "| halfcheetah | 7.0 ± — (1) † |" in table and "| hopper | 40.0 ± 10.0 (2) | 40.0" in table
 
     assert mujoco_1m.main(["--out", str(out), "--promote", "dropout=0.2"]) == 2
