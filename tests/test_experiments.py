@@ -200,6 +200,11 @@ def test_promote_makes_the_new_init_rows_the_protocol_and_keeps_the_old_ones_as_
 
     assert mujoco_1m.main(["--out", str(out), "--promote", "dropout=0.2"]) == 2
     assert "only o2v_init" in capsys.readouterr().err
+    # A rekeyed row that would land on a measured one is refused, not written over it.
+    clash = {"pairs": {}, "ablations": {"hopper/o2v dropout=0.2": old_dropout,
+                                        "hopper/o2v dropout=0.2 o2v_init=lecun_normal": lecun}}
+    with pytest.raises(ValueError, match="overwrite"):
+        mujoco_1m.promote(clash, "o2v_init=orthogonal")
 
 
 @pytest.mark.parametrize("change, message", [("nope=1", "--set takes FIELD=VALUE"),
