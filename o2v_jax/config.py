@@ -326,6 +326,9 @@ def to_dict(config: TrainConfig) -> dict:
 
 def from_dict(data: dict) -> TrainConfig:
     data = dict(data)
+    # A config saved before o2v_init existed (sessions 1-19) is a LeCun-normal O2V; the field's
+    # default became orthogonal in session 21, which such a run's network never was.
+    data.setdefault("o2v_init", "lecun_normal")
     data["hparams"] = HParams(**data.get("hparams", {}))
     data["hidden"] = tuple(data.get("hidden", (64, 64)))
     data["critic_hidden"] = tuple(data.get("critic_hidden", (64, 64)))

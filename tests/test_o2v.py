@@ -221,3 +221,15 @@ def test_unknown_o2v_init_is_refused_before_any_compile():
 
     with pytest.raises(ConfigError, match="o2v_init"):
         validate(TrainConfig(env="point_goals", o2v_init="xavier"))
+
+
+def test_a_config_saved_before_o2v_init_existed_loads_as_the_lecun_network_it_trained():
+    """config.json of a run from before the field (sessions 1-19) has no o2v_init; reloading it
+    must rebuild that run's LeCun-normal network, not the orthogonal default of session 21 on."""
+    from o2v_jax.config import from_dict, to_dict
+
+    saved = to_dict(TrainConfig(env="point_goals"))
+    assert saved["o2v_init"] == "orthogonal"
+    assert from_dict(saved).o2v_init == "orthogonal"  # a new run's config round-trips
+    del saved["o2v_init"]
+    assert from_dict(saved).o2v_init == "lecun_normal"
