@@ -156,12 +156,17 @@ def o2v_init_of(row: dict) -> str | None:
     return row.get("o2v_init", "lecun_normal")
 
 
+def same_init(row: dict, config) -> bool:
+    """Whether a stored row (this script's or experiments/transfer.py's) has the O2V head init
+    `config` would train with; always for the other algos."""
+    return o2v_init_of(row) == (config.o2v_init if config.algo == "o2v" else None)
+
+
 def up_to_date(old: dict | None, config, device: str) -> bool:
     """Whether a stored row answers this call: same device and seed count, at least the steps,
     and for O2V the same head init (a row from before the orthogonal default is rerun)."""
     return bool(old) and old["device"] == device and old["seeds"] == config.num_seeds \
-        and old["steps"] >= config.total_steps \
-        and o2v_init_of(old) == (config.o2v_init if config.algo == "o2v" else None)
+        and old["steps"] >= config.total_steps and same_init(old, config)
 
 
 def ablation_base(record: dict, row: dict) -> dict | None:
@@ -380,8 +385,9 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
         cells = []
         for algo in ALGOS:
             s = row.get(algo)
-            lecun = algo == "o2v" and o2v_init_of(record["pairs"][f"{task}/o2v"]) == "lecun_normal"
-            cells.append("" if s is None else f"{fmt(s['mean'])} ± {fmt(s['se'])} ({s['n']}){' †' if lecun else ''}")
+            stored = record["pairs"].get(pair_key(task, algo))
+            mark = " †" if stored is not None and o2v_init_of(stored) == "lecun_normal" else ""
+            cells.append("" if s is None else f"{fmt(s['mean'])} ± {fmt(s['se'])} ({s['n']}){mark}")
         here = (row["o2v"]["mean"] / row["ppo"]["mean"]) if "o2v" in row and "ppo" in row and row["ppo"]["mean"] else None
         authors = AUTHORS[task]["o2v"] / AUTHORS[task]["ppo"]
         devices = ", ".join(sorted({r["device"] for r in record["pairs"].values() if r["task"] == task}))

@@ -22,7 +22,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from experiments.mujoco_1m import (cut_off, final_returns, fmt, mean_curve, mean_se, merge_files, o2v_init_of,
-                                   train_or_resume, write_record, write_section)
+                                   same_init, train_or_resume, write_record, write_section)
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "transfer.json"
@@ -123,14 +123,15 @@ def report(record: dict) -> str:
              "| pair | algo | here | device | authors |", "|---|---|---|---|---|"]
     # From the rows, not the file's stored summary, which a file written by older code may lack
     # fields of (or, after --report on rekeyed rows, disagree with).
-    for pair, algos in summarize(record["pairs"]).items():
+    summary = summarize(record["pairs"])
+    for pair, algos in summary.items():
         for algo, s in algos.items():
             a = AUTHORS.get(pair, {}).get(s["algo"])
             envs = f", {s['num_envs']} envs" if s.get("num_envs") else ""
             lines.append(f"| {pair} | {algo} | {fmt(s['task1'])} -> {fmt(s['task2'])} ± {fmt(s['task2_se'])} "
                          f"(n={s['n']}{envs}){' †' if s.get('o2v_init') == 'lecun_normal' else ''} | {s.get('device', '')} | "
                          f"{'' if a is None else f'{a[0]} -> {a[1]}'} |")
-    if any(s.get("o2v_init") == "lecun_normal" for algos in summarize(record["pairs"]).values() for s in algos.values()):
+    if any(s.get("o2v_init") == "lecun_normal" for algos in summary.values() for s in algos.values()):
         lines += ["", "† O2V with Flax's LeCun-normal head init, the default before session 21 (now the "
                   "baselines' orthogonal init, `o2v_init`); a rerun replaces these rows."]
     return "\n".join(lines)
@@ -210,10 +211,9 @@ def main(argv=None) -> int:
             for algo in args.algos:
                 key = row_key(pair, algo, args.freeze_embeddings, args.max_action_std, device)
                 old = record["pairs"].get(key)
-                config = transfer_config(pair, algo, args)
                 if (old and old["device"] == device and old["seeds"] == args.seeds
                         and old.get("num_envs", args.num_envs) == args.num_envs
-                        and o2v_init_of(old) == (config.o2v_init if algo == "o2v" else None)):
+                        and same_init(old, transfer_config(pair, algo, args))):
                     print(f"{key}: already in {out}, skipped", flush=True)
                     continue
                 try:

@@ -102,7 +102,8 @@ def test_mujoco_1m_report_names_each_tasks_device(tmp_path):
 
     record = {"pairs": {"swimmer/o2v": pair("swimmer", "o2v", "cpu", [60.0, 40.0]),
                         "swimmer/ppo": pair("swimmer", "ppo", "cpu", [40.0, 40.0]),
-                        "halfcheetah/o2v": pair("halfcheetah", "o2v", "NVIDIA H200", [2000.0])},
+                        "halfcheetah/o2v": pair("halfcheetah", "o2v", "NVIDIA H200", [2000.0]),
+                        "reacher/ppo": pair("reacher", "ppo", "cpu", [-10.0])},  # a task without O2V
               "param_counts": {}}
     mujoco_1m.save(record, tmp_path / "r.json")
     readme = tmp_path / "README.md"
@@ -110,6 +111,7 @@ def test_mujoco_1m_report_names_each_tasks_device(tmp_path):
     lines = {line.split(" | ")[0]: line for line in readme.read_text().splitlines() if line.startswith("| ")}
     assert lines["| swimmer"].endswith("| 1.25 | 1.42 | cpu |")
     assert lines["| halfcheetah"].endswith("| — | 1.21 | NVIDIA H200 |")
+    assert lines["| reacher"].startswith("| reacher |  | -10.0 ± — (1) |")
     assert record["device"] == "NVIDIA H200, cpu"
 
 
