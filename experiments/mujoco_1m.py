@@ -144,22 +144,31 @@ def pair_key(task: str, algo: str, changes: tuple[str, ...] = ()) -> str:
     return " ".join((f"{task}/{algo}",) + tuple(sorted(changes)))
 
 
+def init_changes(changes) -> list[str]:
+    """The `o2v_init=...` entries of an ablation's changes."""
+    return [c for c in changes if c.startswith("o2v_init=")]
+
+
 def o2v_init_of(row: dict) -> str | None:
     """The head init an O2V result row trained with (None for the other algos): its ablation's
     `--set o2v_init=...`, its `o2v_init`, or for rows written before the field existed (sessions
     1-20, when it was the default) Flax's LeCun normal."""
     if row["algo"] != "o2v":
         return None
-    for change in row.get("set", []):
-        if change.startswith("o2v_init="):
-            return change.split("=", 1)[1]
+    for change in init_changes(row.get("set", [])):
+        return change.split("=", 1)[1]
     return row.get("o2v_init", "lecun_normal")
+
+
+def init_record(config) -> dict:
+    """What a result row records of its config's O2V head init (nothing for the other algos)."""
+    return {"o2v_init": config.o2v_init} if config.algo == "o2v" else {}
 
 
 def same_init(row: dict, config) -> bool:
     """Whether a stored row (this script's or experiments/transfer.py's) has the O2V head init
     `config` would train with; always for the other algos."""
-    return o2v_init_of(row) == (config.o2v_init if config.algo == "o2v" else None)
+    return o2v_init_of(row) == init_record(config).get("o2v_init")
 
 
 def up_to_date(old: dict | None, config, device: str) -> bool:
@@ -174,7 +183,7 @@ def ablation_base(record: dict, row: dict) -> dict | None:
     also names an O2V init (`... o2v_init=lecun_normal`: run before the orthogonal default) the
     row of that init alone, itself an ablation. A pure init ablation's base is the protocol row."""
     changes = row.get("set", [])
-    inits = [c for c in changes if c.startswith("o2v_init=")]
+    inits = init_changes(changes)
     if inits and len(changes) > len(inits):
         return record.get("ablations", {}).get(pair_key(row["task"], row["algo"], tuple(inits)))
     return record["pairs"].get(pair_key(row["task"], row["algo"]))
@@ -204,7 +213,7 @@ def promote(record: dict, change: str) -> list[str]:
         row = ablations[key]
         changes = row.get("set") or key.split(" ")[1:]  # the oldest rows name their changes only in the key
         init = o2v_init_of(dict(row, set=changes))
-        if init is None or init == value or any(c.startswith("o2v_init=") for c in changes):
+        if init is None or init == value or init_changes(changes):
             continue
         changes = tuple(sorted(changes + [f"o2v_init={init}"]))
         new_key = pair_key(row["task"], row["algo"], changes)
@@ -249,7 +258,7 @@ def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
         "resumed_from_step": summary["resumed_from_step"],
         "compile_s": summary["compile_s"], "sps_train": summary["sps_train"],
         **({"set": sorted(args.set)} if args.set else {}),
-        **({"o2v_init": config.o2v_init} if algo == "o2v" else {}),
+        **init_record(config),
     }
 
 

@@ -21,8 +21,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from experiments.mujoco_1m import (cut_off, final_returns, fmt, mean_curve, mean_se, merge_files, o2v_init_of,
-                                   same_init, train_or_resume, write_record, write_section)
+from experiments.mujoco_1m import (cut_off, final_returns, fmt, init_record, mean_curve, mean_se, merge_files,
+                                   o2v_init_of, same_init, train_or_resume, write_record, write_section)
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "transfer.json"
@@ -96,7 +96,7 @@ def run_pair(pair: str, algo: str, args) -> dict:
                   [[r["episode_return_per_seed"][s] for r in records] for s in range(args.seeds)]},
         "wall_s": round(time.perf_counter() - t0, 1), "sps_train": summary["sps_train"],
         "resumed_from_step": summary["resumed_from_step"],
-        **({"o2v_init": config.o2v_init} if algo == "o2v" else {}),
+        **init_record(config),
     }
 
 
