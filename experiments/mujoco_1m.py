@@ -10,7 +10,7 @@
 One process per call; each (task, algo) pair trains all its seeds in one jitted, vmapped run
 (`o2v_jax.presets.paper`), then a deterministic evaluation. Results go to
 experiments/results/mujoco_1m.json after every pair, so a call cut off by a time limit keeps
-what it finished and the next call continues (pairs already there with the same protocol and
+what it finished and the next call continues (pairs already there with the same config and
 device are skipped; the pair that was cut off resumes from the checkpoint its SIGTERM wrote in
 --runs-dir, if that is still there and holds the same config). The report (experiments/README.md
 section between the RESULTS markers, and PNG learning curves) is rebuilt from the JSON.
@@ -171,11 +171,33 @@ def same_init(row: dict, config) -> bool:
     return o2v_init_of(row) == init_record(config).get("o2v_init")
 
 
+def config_record(config) -> dict:
+    """A result row's whole config, so that a later change of any default finds the row stale."""
+    from o2v_jax.config import to_dict
+
+    return {"config": to_dict(config)}
+
+
+def same_config(row: dict, config) -> bool:
+    """Whether a stored row trained `config`, its step budget aside (`up_to_date` lets a longer
+    run answer a shorter one). Rows written before rows recorded their config (sessions 1-21)
+    know only their O2V head init, the one default that changed while they were written."""
+    if "config" not in row:
+        return same_init(row, config)
+    from o2v_jax.config import from_dict, to_dict
+
+    # Through from_dict, so a field added after the row was written takes its default (adding a
+    # field keeps the old behaviour as the default), as a run's config.json does on reload.
+    stored, wanted = to_dict(from_dict(row["config"])), to_dict(config)
+    return {k: v for k, v in stored.items() if k != "total_steps"} == \
+        {k: v for k, v in wanted.items() if k != "total_steps"}
+
+
 def up_to_date(old: dict | None, config, device: str) -> bool:
     """Whether a stored row answers this call: same device and seed count, at least the steps,
-    and for O2V the same head init (a row from before the orthogonal default is rerun)."""
+    and the same config (for rows without one, the same O2V head init)."""
     return bool(old) and old["device"] == device and old["seeds"] == config.num_seeds \
-        and old["steps"] >= config.total_steps and same_init(old, config)
+        and old["steps"] >= config.total_steps and same_config(old, config)
 
 
 def ablation_base(record: dict, row: dict) -> dict | None:
@@ -258,7 +280,7 @@ def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
         "resumed_from_step": summary["resumed_from_step"],
         "compile_s": summary["compile_s"], "sps_train": summary["sps_train"],
         **({"set": sorted(args.set)} if args.set else {}),
-        **init_record(config),
+        **init_record(config), **config_record(config),
     }
 
 

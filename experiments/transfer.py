@@ -21,8 +21,9 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from experiments.mujoco_1m import (cut_off, final_returns, fmt, init_record, mean_curve, mean_se, merge_files,
-                                   o2v_init_of, same_init, train_or_resume, write_record, write_section)
+from experiments.mujoco_1m import (config_record, cut_off, final_returns, fmt, init_record, mean_curve, mean_se,
+                                   merge_files, o2v_init_of, same_config, train_or_resume, write_record,
+                                   write_section)
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "transfer.json"
@@ -96,7 +97,7 @@ def run_pair(pair: str, algo: str, args) -> dict:
                   [[r["episode_return_per_seed"][s] for r in records] for s in range(args.seeds)]},
         "wall_s": round(time.perf_counter() - t0, 1), "sps_train": summary["sps_train"],
         "resumed_from_step": summary["resumed_from_step"],
-        **init_record(config),
+        **init_record(config), **config_record(config),
     }
 
 
@@ -213,7 +214,7 @@ def main(argv=None) -> int:
                 old = record["pairs"].get(key)
                 if (old and old["device"] == device and old["seeds"] == args.seeds
                         and old.get("num_envs", args.num_envs) == args.num_envs
-                        and same_init(old, transfer_config(pair, algo, args))):
+                        and same_config(old, transfer_config(pair, algo, args))):
                     print(f"{key}: already in {out}, skipped", flush=True)
                     continue
                 try:

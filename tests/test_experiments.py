@@ -209,6 +209,42 @@ def test_promote_makes_the_new_init_rows_the_protocol_and_keeps_the_old_ones_as_
         mujoco_1m.promote(clash, "o2v_init=orthogonal")
 
 
+def test_a_row_records_its_config_and_is_rerun_once_any_field_of_it_differs(tmp_path, monkeypatch):
+    """The row `run_pair` writes holds its whole config: it answers the same call after a trip
+    through JSON, and not one that differs in any field (a default that changed, a scalar
+    hyperparameter, a width); a longer run answers a shorter call; a field added after the row was
+    written takes its default. A row without a config (sessions 1-21) is judged by its O2V init."""
+    import argparse
+
+    import o2v_jax.evaluate
+    from experiments import mujoco_1m
+
+    monkeypatch.setattr(mujoco_1m, "train_or_resume", lambda config, out: (
+        {"resumed_from_step": 0, "compile_s": 1.0, "sps_train": 1.0},
+        [{"step": config.total_steps, "episode_return_per_seed": [1.0, 2.0], "episode_count_per_seed": [1, 1]}]))
+    monkeypatch.setattr(o2v_jax.evaluate, "evaluate", lambda *a, **k: {"mean_return_per_seed": [1.0, 2.0]})
+    monkeypatch.setattr(mujoco_1m, "count_params", lambda config: 10)
+    args = argparse.Namespace(num_envs=64, seeds=2, steps=10 ** 6, set=[], eval_episodes=1)
+    row = json.loads(json.dumps(mujoco_1m.run_pair("hopper", "ppo", args, tmp_path)))
+    config = mujoco_1m.pair_config("hopper", "ppo", args)
+    assert row["config"]["obs_clip"] == 10.0 and row["config"]["hparams"]["discount"] == 0.99
+    assert mujoco_1m.up_to_date(row, config, "cpu")
+    assert not mujoco_1m.up_to_date(row, replace(config, obs_clip=5.0), "cpu")
+    assert not mujoco_1m.up_to_date(row, replace(config, hparams=config.hparams.replace(discount=0.97)), "cpu")
+    assert not mujoco_1m.up_to_date(row, replace(config, hidden=(32, 32)), "cpu")
+    assert mujoco_1m.up_to_date(row, replace(config, total_steps=config.total_steps // 2), "cpu")
+    assert not mujoco_1m.up_to_date(row, replace(config, total_steps=2 * config.total_steps), "cpu")
+    older = json.loads(json.dumps(row))
+    del older["config"]["update_carry"]
+    assert mujoco_1m.up_to_date(older, config, "cpu")
+    assert not mujoco_1m.up_to_date(older, replace(config, update_carry="tree"), "cpu")
+    del older["config"]
+    assert mujoco_1m.up_to_date(older, replace(config, obs_clip=5.0), "cpu")  # all it knows is its (absent) init
+    o2v = replace(config, algo="o2v")
+    assert not mujoco_1m.up_to_date(dict(older, algo="o2v"), o2v, "cpu")  # a LeCun row: rerun
+    assert mujoco_1m.up_to_date(dict(older, algo="o2v", o2v_init="orthogonal"), o2v, "cpu")
+
+
 @pytest.mark.parametrize("change, message", [("nope=1", "--set takes FIELD=VALUE"),
                                               ("max_action_std=-1", "max_action_std must be >= 0"),
                                               ("num_epochs=many", "--set num_epochs takes int")])
