@@ -52,9 +52,16 @@ def transfer_config(pair: str, algo: str, args):
                    episode_length=1000)
 
 
-def variant(freeze_embeddings: bool, max_action_std: float) -> str:
-    """The suffix naming a run's deviations from the protocol: '+frozen', '+std1', ..."""
-    return ("+frozen" if freeze_embeddings else "") + (f"+std{max_action_std:g}" if max_action_std > 0 else "")
+def variant(freeze_embeddings: bool, max_action_std: float, o2v_init: str | None = None) -> str:
+    """The suffix naming a run's deviations from the protocol: '+lecun' (an O2V row with the head
+    init of before session 21), '+frozen', '+std1', ..."""
+    return (("+lecun" if o2v_init == "lecun_normal" else "") + ("+frozen" if freeze_embeddings else "")
+            + (f"+std{max_action_std:g}" if max_action_std > 0 else ""))
+
+
+def row_variant(row: dict) -> str:
+    """A stored row's `variant`."""
+    return variant(row["freeze_embeddings"], row.get("max_action_std", 0.0), o2v_init_of(row))
 
 
 def device_tag(device: str) -> str:
@@ -64,15 +71,16 @@ def device_tag(device: str) -> str:
     return "" if device.lower() == "cpu" else "@gpu"
 
 
-def row_key(pair: str, algo: str, freeze_embeddings: bool, max_action_std: float, device: str) -> str:
-    return f"{pair}/{algo}{variant(freeze_embeddings, max_action_std)}{device_tag(device)}"
+def row_key(pair: str, algo: str, tag: str, device: str) -> str:
+    """'pair/algo', its `variant` tag and its `device_tag`: 'reacher/o2v+lecun+std1@gpu'."""
+    return f"{pair}/{algo}{tag}{device_tag(device)}"
 
 
 def rekeyed(pairs: dict) -> dict:
-    """A results file's rows under the keys `row_key` gives them (files written before the
-    device tag keyed GPU rows like CPU ones)."""
-    return {row_key(r["pair"], r["algo"], r["freeze_embeddings"], r.get("max_action_std", 0.0), r["device"]): r
-            for r in pairs.values()}
+    """A results file's rows under the keys `row_key` gives them: files written before the
+    device tag keyed GPU rows like CPU ones, and before the orthogonal O2V default (session 21)
+    LeCun O2V rows like the orthogonal ones that now sit beside them."""
+    return {row_key(r["pair"], r["algo"], row_variant(r), r["device"]): r for r in pairs.values()}
 
 
 def run_pair(pair: str, algo: str, args) -> dict:
@@ -104,7 +112,7 @@ def run_pair(pair: str, algo: str, args) -> dict:
 def summarize(pairs: dict) -> dict:
     out = {}
     for r in pairs.values():
-        key = r["algo"] + variant(r["freeze_embeddings"], r.get("max_action_std", 0.0)) + device_tag(r["device"])
+        key = r["algo"] + row_variant(r) + device_tag(r["device"])
         out.setdefault(r["pair"], {})[key] = {"algo": r["algo"], "task1": mean_se(r["task1_return"])["mean"],
                                               "task2": mean_se(r["task2_return"])["mean"],
                                               "task2_se": mean_se(r["task2_return"])["se"], "n": r["seeds"],
@@ -130,11 +138,10 @@ def report(record: dict) -> str:
             a = AUTHORS.get(pair, {}).get(s["algo"])
             envs = f", {s['num_envs']} envs" if s.get("num_envs") else ""
             lines.append(f"| {pair} | {algo} | {fmt(s['task1'])} -> {fmt(s['task2'])} ± {fmt(s['task2_se'])} "
-                         f"(n={s['n']}{envs}){' †' if s.get('o2v_init') == 'lecun_normal' else ''} | {s.get('device', '')} | "
-                         f"{'' if a is None else f'{a[0]} -> {a[1]}'} |")
+                         f"(n={s['n']}{envs}) | {s.get('device', '')} | {'' if a is None else f'{a[0]} -> {a[1]}'} |")
     if any(s.get("o2v_init") == "lecun_normal" for algos in summary.values() for s in algos.values()):
-        lines += ["", "† O2V with Flax's LeCun-normal head init, the default before session 21 (now the "
-                  "baselines' orthogonal init, `o2v_init`); a rerun replaces these rows."]
+        lines += ["", "`+lecun`: O2V with Flax's LeCun-normal head init, the default before session 21 (now the "
+                  "baselines' orthogonal init, `o2v_init`); an orthogonal rerun is its own row beside it."]
     return "\n".join(lines)
 
 
@@ -210,11 +217,13 @@ def main(argv=None) -> int:
         device = jax.devices()[0].device_kind
         for pair in args.pairs:
             for algo in args.algos:
-                key = row_key(pair, algo, args.freeze_embeddings, args.max_action_std, device)
+                config = transfer_config(pair, algo, args)
+                tag = variant(args.freeze_embeddings, args.max_action_std, init_record(config).get("o2v_init"))
+                key = row_key(pair, algo, tag, device)
                 old = record["pairs"].get(key)
                 if (old and old["device"] == device and old["seeds"] == args.seeds
                         and old.get("num_envs", args.num_envs) == args.num_envs
-                        and same_config(old, transfer_config(pair, algo, args))):
+                        and same_config(old, config)):
                     print(f"{key}: already in {out}, skipped", flush=True)
                     continue
                 try:

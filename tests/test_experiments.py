@@ -326,14 +326,14 @@ def test_transfer_summary_and_report_table():
                                   task1_return=[600.0, 700.0], task2_return=[500.0, 500.0])}
     summary = summarize(pairs)
     assert summary["cartpole"]["o2v"]["task1"] == 850.0 and summary["cartpole"]["o2v"]["task2_se"] == 100.0
-    assert summary["cartpole"]["o2v+frozen"]["n"] == 1
+    assert summary["cartpole"]["o2v+lecun+frozen"]["n"] == 1  # no o2v_init: a LeCun row, named so
     assert summary["cartpole"]["o2v+std1"]["task2"] == 600.0  # a capped-std run is its own row
     assert summary["fish"]["dac@gpu"]["task1"] == 650.0 and summary["fish"]["dac"]["task1"] == 500.0
     assert summary["cartpole"]["o2v+std1"]["algo"] == "o2v"  # the authors' column is looked up by it
     table = report({"device": "cpu", "pairs": pairs})
     assert "| cartpole | o2v | 850.0 -> 200.0 ± 100.0 (n=2) | cpu | 857.9 -> 966.2 |" in table
-    # A row from before the orthogonal default (no o2v_init) is marked, and the mark explained.
-    assert "| cartpole | o2v+frozen | 850.0 -> 50.0 ± — (n=1) † | cpu |" in table and "† O2V with Flax's" in table
+    # A row from before the orthogonal default (no o2v_init) is named so, and the name explained.
+    assert "| cartpole | o2v+lecun+frozen | 850.0 -> 50.0 ± — (n=1) | cpu |" in table and "`+lecun`: O2V with Flax's" in table
     assert "| cartpole | o2v+std1 | 700.0 -> 600.0 ± — (n=1) | cpu | 857.9 -> 966.2 |" in table
     assert "| fish | dac | 500.0 -> 400.0 ± — (n=1, 64 envs) | cpu | 670.5 -> 503.9 |" in table  # envs per seed shown
     assert "| fish | dac@gpu | 650.0 -> 500.0 ± 0.0 (n=2, 256 envs) | NVIDIA H100 | 670.5 -> 503.9 |" in table
@@ -361,6 +361,18 @@ def test_transfer_merge_keeps_cpu_rows_beside_gpu_rows_of_the_same_pair(tmp_path
                                                          "num_envs": 256, "device": "NVIDIA H100 80GB HBM3"}
     assert merged["device"] == "NVIDIA H100 80GB HBM3, cpu"
     assert main(["--out", str(out), "--merge", str(tmp_path / "missing.json")]) == 2
+
+    # An orthogonal O2V rerun keyed 'cartpole/o2v' keeps the LeCun row it would have replaced,
+    # which moves to 'cartpole/o2v+lecun'; the stored summary names the init of each.
+    lecun = dict(row("cpu", 5, 900.0), algo="o2v")  # written before rows recorded their init
+    out.write_text(json.dumps({"pairs": {"cartpole/o2v": lecun}}))
+    side.write_text(json.dumps({"pairs": {"cartpole/o2v": dict(row("cpu", 5, 950.0), algo="o2v",
+                                                               o2v_init="orthogonal")}}))
+    assert main(["--out", str(out), "--merge", str(side)]) == 0
+    merged = json.loads(out.read_text())
+    assert set(merged["pairs"]) == {"cartpole/o2v", "cartpole/o2v+lecun"}
+    assert merged["summary"]["cartpole"]["o2v"]["task2"] == 950.0
+    assert merged["summary"]["cartpole"]["o2v+lecun"]["o2v_init"] == "lecun_normal"
 
 
 def test_transfer_cli_rejects_envs_that_do_not_divide_the_update_before_any_compile(capsys):
