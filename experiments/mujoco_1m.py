@@ -194,10 +194,18 @@ def same_config(row: dict, config) -> bool:
 
 
 def up_to_date(old: dict | None, config, device: str) -> bool:
-    """Whether a stored row answers this call: same device and seed count, at least the steps,
-    and the same config (for rows without one, the same O2V head init)."""
-    return bool(old) and old["device"] == device and old["seeds"] == config.num_seeds \
-        and old["steps"] >= config.total_steps and same_config(old, config)
+    """Whether a stored row (this script's or experiments/transfer.py's) answers this call: same
+    device, seed count and envs, the same config (for rows without one, the same O2V head init),
+    and at least the steps; a transfer row must switch task at the same step, since a longer
+    first task is another experiment, not a longer run."""
+    if not old or old["device"] != device or old["seeds"] != config.num_seeds \
+            or old.get("num_envs", config.num_envs) != config.num_envs:
+        return False
+    if "steps_per_task" in old:
+        long_enough = old["steps_per_task"] == config.transfer_at
+    else:
+        long_enough = old["steps"] >= config.total_steps
+    return long_enough and same_config(old, config)
 
 
 def ablation_base(record: dict, row: dict) -> dict | None:

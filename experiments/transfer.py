@@ -22,7 +22,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from experiments.mujoco_1m import (config_record, cut_off, final_returns, fmt, init_record, mean_curve, mean_se,
-                                   merge_files, o2v_init_of, same_config, train_or_resume, write_record,
+                                   merge_files, o2v_init_of, train_or_resume, up_to_date, write_record,
                                    write_section)
 
 HERE = Path(__file__).parent
@@ -221,9 +221,7 @@ def main(argv=None) -> int:
                 tag = variant(args.freeze_embeddings, args.max_action_std, init_record(config).get("o2v_init"))
                 key = row_key(pair, algo, tag, device)
                 old = record["pairs"].get(key)
-                if (old and old["device"] == device and old["seeds"] == args.seeds
-                        and old.get("num_envs", args.num_envs) == args.num_envs
-                        and same_config(old, config)):
+                if up_to_date(old, config, device):
                     print(f"{key}: already in {out}, skipped", flush=True)
                     continue
                 try:

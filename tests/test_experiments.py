@@ -375,6 +375,32 @@ def test_transfer_merge_keeps_cpu_rows_beside_gpu_rows_of_the_same_pair(tmp_path
     assert merged["summary"]["cartpole"]["o2v+lecun"]["o2v_init"] == "lecun_normal"
 
 
+def test_a_transfer_row_is_up_to_date_only_at_the_same_switch_step_envs_and_config():
+    """transfer.py skips a pair through mujoco_1m's `up_to_date`: a transfer row answers a call
+    with the same device, seeds, envs, config and switch step; a longer first task is another
+    experiment (not a longer run), even for a row without a config (sessions 1-21)."""
+    import argparse
+
+    from experiments.mujoco_1m import config_record, up_to_date
+    from experiments.transfer import transfer_config
+
+    args = argparse.Namespace(num_envs=64, seeds=5, steps_per_task=10 ** 6, freeze_embeddings=False, max_action_std=0.0)
+    config = transfer_config("cartpole", "ppo", args)
+    row = dict(config_record(config), pair="cartpole", algo="ppo", device="cpu", seeds=5, num_envs=64,
+               steps_per_task=10 ** 6)
+    assert up_to_date(row, config, "cpu")
+    assert not up_to_date(row, config, "NVIDIA H100")
+    assert not up_to_date(dict(row, seeds=10), config, "cpu")
+    assert not up_to_date(dict(row, num_envs=128), config, "cpu")
+    longer = transfer_config("cartpole", "ppo", argparse.Namespace(**dict(vars(args), steps_per_task=2 * 10 ** 6)))
+    shorter = transfer_config("cartpole", "ppo", argparse.Namespace(**dict(vars(args), steps_per_task=10 ** 5)))
+    assert not up_to_date(row, longer, "cpu") and not up_to_date(row, shorter, "cpu")
+    capped = transfer_config("cartpole", "ppo", argparse.Namespace(**dict(vars(args), max_action_std=1.0)))
+    assert not up_to_date(row, capped, "cpu")
+    legacy = {k: v for k, v in row.items() if k != "config"}
+    assert up_to_date(legacy, config, "cpu") and not up_to_date(legacy, shorter, "cpu")
+
+
 def test_transfer_cli_rejects_envs_that_do_not_divide_the_update_before_any_compile(capsys):
     from experiments.transfer import main
 
