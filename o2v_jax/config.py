@@ -92,6 +92,9 @@ class TrainConfig:
     """Stop gradients from the decoder and critic into the embeddings (the authors' choice)."""
     update_mode: str = "joint"
     """'joint': one loss for both policies; 'alternating': option epochs, then action epochs (authors)."""
+    critic_pass: bool = False
+    """ppo only: a value-loss-only pass before the PPO pass ('joint': the value loss counts twice),
+    what a one-option O2V's option pass does to its critic; a control for that ablation."""
     bootstrap_truncation: bool = True
     """Bootstrap at time limits (True) or treat them as terminal like the authors (False)."""
     normalize_observations: bool = True
@@ -288,6 +291,8 @@ def validate(config: TrainConfig) -> None:
         raise ConfigError(f"unknown update_carry {config.update_carry!r}; valid: {', '.join(UPDATE_CARRIES)}")
     if config.update_mode not in UPDATE_MODES:
         raise ConfigError(f"unknown update_mode {config.update_mode!r}; valid: {', '.join(UPDATE_MODES)}")
+    if config.critic_pass and config.algo != "ppo":
+        raise ConfigError(f"critic_pass is flat PPO's (a one-option O2V has one already); algo {config.algo!r}")
     if not config.obs_clip >= 0:
         raise ConfigError(f"obs_clip must be >= 0 (0: no clip), got {config.obs_clip}")
     if not config.adam_eps > 0:

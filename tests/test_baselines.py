@@ -267,3 +267,45 @@ def test_state_independent_std_is_one_learned_parameter_per_action():
     np.testing.assert_allclose(params["params"]["std_param"], [1.0, 1.0])
     raw, _ = agent.network.apply(params, jnp.ones((5, 4)))
     np.testing.assert_allclose(agent.head.std(raw), np.log1p(np.e) + 1e-3, rtol=1e-6)  # softplus(1) + 1e-3
+
+
+def test_ppo_critic_pass_trains_only_the_value_net_in_a_pass_of_its_own():
+    """critic_pass (the control for a one-option O2V's option pass): a loss term of the value MLP
+    alone, value_coef x the value loss, run as its own pass of num_epochs epochs before PPO's."""
+    from o2v_jax.agents.base import Minibatch
+
+    config = TrainConfig(env="point_goals", algo="ppo", critic_pass=True, update_mode="alternating", num_envs=8,
+                         unroll_length=16, num_minibatches=4, num_epochs=2, total_steps=8 * 16,
+                         iterations_per_chunk=1, hidden=(16, 16), critic_hidden=(16, 16))
+    agent = make_train(config).agent
+    assert agent.loss_groups == ("critic", "ppo")
+    params = agent.init(jax.random.PRNGKey(0))
+    k_obs, k_act, k_ret = jax.random.split(jax.random.PRNGKey(1), 3)
+    obs = jax.random.normal(k_obs, (6, 4))
+    raw_action = jax.random.normal(k_act, (6, 2))
+    ret = jax.random.normal(k_ret, (6,))
+    raw, _ = agent.network.apply(params, obs)
+    batch = Minibatch(obs=obs, action=raw_action, extras={"raw_action": raw_action,
+                                                          "action_logp": agent.head.log_prob(raw, raw_action)},
+                      targets={"action_adv": jnp.linspace(-1.0, 1.0, 6), "action_ret": ret})
+    hp = config.hparams
+    terms, _ = agent.loss_terms(params, batch, hp, jax.random.PRNGKey(2))
+    value = agent.network.apply(params, obs)[1]
+    np.testing.assert_allclose(terms["critic"], hp.value_coef * 0.5 * np.mean((np.asarray(value) - np.asarray(ret)) ** 2),
+                               rtol=1e-6)
+    grads = jax.grad(lambda p: agent.loss_terms(p, batch, hp, jax.random.PRNGKey(2))[0]["critic"])(params)
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads["params"]["policy"]))
+    assert max(float(jnp.abs(g).max()) for g in jax.tree.leaves(grads["params"]["value"])) > 0.0
+
+    import optax
+
+    def optimiser_steps(cfg):
+        trainer = make_train(cfg)
+        state, _ = jax.jit(trainer.train_chunk)(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
+        return int(optax.tree_utils.tree_get(state.opt_state, "count"))
+
+    steps_per_pass = config.num_epochs * config.num_minibatches
+    assert optimiser_steps(config) == 2 * steps_per_pass
+    assert optimiser_steps(replace(config, critic_pass=False)) == steps_per_pass
+    with pytest.raises(ConfigError, match="critic_pass is flat PPO's"):
+        validate(replace(config, algo="o2v"))

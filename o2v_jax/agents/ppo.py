@@ -87,7 +87,10 @@ class PPOAgent:
         metrics = {"action_pg_loss": pg, "action_value_loss": value_loss, "action_entropy": entropy,
                    "action_approx_kl": stats["approx_kl"], "action_clip_frac": stats["clip_frac"],
                    "action_std": self.head.std(raw).mean()}
-        return {"ppo": loss}, metrics
+        terms = {"ppo": loss}
+        if "critic" in self.loss_groups:
+            terms["critic"] = hparams.value_coef * value_loss
+        return terms, metrics
 
     def rollout_metrics(self, extras: dict) -> dict:
         return {}
@@ -98,4 +101,6 @@ def make_ppo_agent(config, obs_size: int, action_size: int) -> PPOAgent:
                          activation=config.actor_activation or "tanh", critic_hidden=tuple(config.critic_hidden),
                          critic_activation=config.critic_activation,
                          state_dependent_std=config.state_dependent_std, kernel_init=config.kernel_init)
-    return PPOAgent(network=network, head=gaussian_head(config), obs_size=obs_size, advantage=config.advantage)
+    return PPOAgent(network=network, head=gaussian_head(config), obs_size=obs_size, advantage=config.advantage,
+                    # The critic pass comes first, as the option pass does in O2V's alternating update.
+                    loss_groups=("critic", "ppo") if config.critic_pass else ("ppo",))
