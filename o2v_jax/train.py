@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--o2v-init", choices=O2V_INITS, default=None,
                    help="o2v's decoder, critic and option heads: the baselines' orthogonal (default) or Flax's lecun_normal")
     p.add_argument("--update-mode", choices=UPDATE_MODES, default=None)
+    p.add_argument("--critic-pass", action="store_true",
+                   help="ppo: a value-loss-only pass before each PPO pass (a one-option O2V's option pass)")
     p.add_argument("--no-detach-embeddings", action="store_true", help="let decoder/critic gradients reach the embeddings")
     p.add_argument("--no-bootstrap-truncation", action="store_true", help="treat time limits as terminal (authors)")
     p.add_argument("--no-normalize-observations", action="store_true")
@@ -130,6 +132,8 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
             changes[name] = getattr(args, name)
     if args.squash_actions:
         changes["squash_actions"] = True
+    if args.critic_pass:
+        changes["critic_pass"] = True
     if args.no_detach_embeddings:
         changes["detach_embeddings"] = False
     if args.no_bootstrap_truncation:

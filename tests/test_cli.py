@@ -89,6 +89,11 @@ def test_defaults_follow_the_device():
     baseline = config_from_args(build_parser().parse_args(["--env", "ant", "--algo", "dac", "--max-action-std", "1"]),
                                 accelerator=False)
     assert baseline.max_action_std == 1.0  # every algorithm's Gaussian head reads it
+    ppo = config_from_args(build_parser().parse_args(["--env", "ant", "--algo", "ppo", "--critic-pass"]),
+                           accelerator=False)
+    assert ppo.critic_pass and not config_from_args(build_parser().parse_args(["--env", "ant"]), accelerator=False).critic_pass
+    with pytest.raises(ConfigError, match="critic_pass is flat PPO's"):
+        config_from_args(build_parser().parse_args(["--env", "ant", "--critic-pass"]), accelerator=False)
 
 
 def test_field_value_overrides_parse_by_field_type_and_reject_unknown_fields():
