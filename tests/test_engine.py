@@ -59,6 +59,15 @@ def test_vmapped_seeds_match_single_runs(single_run):
     assert max(jax.tree.leaves(diff)) > 1e-4  # different seeds learn different things
 
 
+def test_a_seed_gets_the_same_key_whatever_the_number_of_seeds():
+    # Seed i of a ten-wide run is seed i of a five-wide one (fold_in, not split): what is left
+    # between two such runs is float rounding of the wider vmap, which RL amplifies over 1M steps.
+    from o2v_jax.run import seed_keys
+    five, ten = (np.asarray(jax.random.key_data(seed_keys(replace(TINY, num_seeds=n)))) for n in (5, 10))
+    np.testing.assert_array_equal(ten[:5], five)
+    assert len(np.unique(ten, axis=0)) == 10
+
+
 def test_hparams_sweep_vmaps_over_learning_rate():
     trainer = make_train(TINY)
     hps = jax.tree.map(lambda *x: jnp.stack(x), HParams(learning_rate=0.0).as_arrays(),
