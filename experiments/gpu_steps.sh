@@ -1,22 +1,26 @@
-# The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP` from
-# the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else orth.
-# Each step fits one 600 s call; results land in $OUT (merge them here with `--merge FILE`).
+# The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else orth.
+# Each step fits one 600 s call with its setup; a 1M-step pair of 10 seeds x 256 envs took 190-360 s
+# on one H100/H200 (halfcheetah O2V 241 s, humanoidstandup O2V 357 s), so a humanoid step is one
+# pair, and a warm machine (30 s idle) takes the next step without a new start.
+# Results land in $OUT (merge them here with `--merge FILE`).
 source experiments/gpu_env.sh || exit 1
 DEV=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1); echo "device: $DEV"
 python -m pip list 2>/dev/null | grep -i -E "^(jax|nvidia-cu)" > $OUT/pip-jax.txt
 STEP=${1:-auto}
-m1m() { timeout ${T:-560} python -m experiments.mujoco_1m --seeds 10 --out $OUT/$1.json --runs-dir /tmp/runs "${@:2}"; r=$?
+m1m() { timeout ${T:-540} python -m experiments.mujoco_1m --seeds 10 --out $OUT/$1.json --runs-dir /tmp/runs "${@:2}"; r=$?
         for d in /tmp/runs/*/; do n=$(basename "$d"); [ -f "$d/metrics.jsonl" ] && cp "$d/metrics.jsonl" "$OUT/$n.metrics.jsonl"; done; return $r; }
 case "$STEP:$DEV" in
   auto:*H100*|parity:*)
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout 545 python -m benchmarks.brax_parity --seeds 3 --only ours --out $OUT/brax_parity.json ;;
-  hsu:*) m1m hsu --tasks humanoidstandup --algos ppo dac ;;
-  hsu2:*) m1m hsu2 --tasks humanoidstandup --algos ppoc ahp ;;
-  auto:*|orth:*) m1m orth --tasks halfcheetah humanoidstandup --algos o2v ;;  # their O2V rows predate the orthogonal init
-  hum:*) m1m hum --tasks humanoid --algos o2v ppo ;;
-  hum2:*) m1m hum2 --tasks humanoid --algos dac ppoc ahp ;;
-  tr:*) timeout 560 python -m experiments.transfer --pairs reacher cheetah --algos o2v dac --seeds 10 --out $OUT/t.json --runs-dir /tmp/truns ;;
+  # the two GPU O2V rows predate the orthogonal init: orth reruns halfcheetah's, orth2 humanoidstandup's
+  auto:*|orth:*) m1m orth --tasks halfcheetah --algos o2v ;;
+  orth2:*) m1m orth2 --tasks humanoidstandup --algos o2v ;;
+  hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppo} ;;   # then hsu dac, hsu ppoc, hsu ahp
+  hum:*) m1m hum --tasks humanoid --algos ${2:-o2v} ;;          # then hum ppo, dac, ppoc, ahp
+  # reacher's 2M-step pairs: 90-170 s each (cartpole's o2v 168 s, reacher's ppo 91 s); then tr cheetah
+  tr:*) timeout 540 python -m experiments.transfer --pairs ${2:-reacher} --algos o2v dac --seeds 10 --out $OUT/t.json --runs-dir /tmp/truns ;;
   flags:*)
     SP=$(python -c "import jaxlib,os;print(os.path.dirname(os.path.dirname(jaxlib.__file__)))")
     for f in $(find $SP/jaxlib $SP/jax_plugins $SP/jax_cuda* -name '*.so*' 2>/dev/null); do strings $f | grep -oE 'xla_gpu_[a-z0-9_]*(split|gemm|autotun|command_buffer)[a-z0-9_]*'; done | sort -u > $OUT/xla_flags.txt; wc -l $OUT/xla_flags.txt
