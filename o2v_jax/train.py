@@ -22,6 +22,12 @@ _CONFIG_FLAGS = {
 }
 # flags with choices that set the TrainConfig field of the same name
 _CHOICE_FLAGS = ("critic_activation", "actor_activation", "kernel_init", "o2v_init", "update_mode", "advantage")
+# store_true flags: the config field each one sets, and to what.
+_SWITCHES = {"squash_actions": ("squash_actions", True), "critic_pass": ("critic_pass", True),
+             "no_detach_embeddings": ("detach_embeddings", False),
+             "no_bootstrap_truncation": ("bootstrap_truncation", False),
+             "no_normalize_observations": ("normalize_observations", False),
+             "step_metrics": ("step_metrics", True)}
 _HPARAM_FLAGS = {
     "lr": "learning_rate", "clip_eps": "clip_eps", "discount": "discount", "gae_lambda": "gae_lambda",
     "option_entropy": "option_entropy_coef", "action_entropy": "action_entropy_coef",
@@ -130,18 +136,9 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
     for name in _CHOICE_FLAGS:
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
-    if args.squash_actions:
-        changes["squash_actions"] = True
-    if args.critic_pass:
-        changes["critic_pass"] = True
-    if args.no_detach_embeddings:
-        changes["detach_embeddings"] = False
-    if args.no_bootstrap_truncation:
-        changes["bootstrap_truncation"] = False
-    if args.no_normalize_observations:
-        changes["normalize_observations"] = False
-    if args.step_metrics:
-        changes["step_metrics"] = True
+    for flag, (field, value) in _SWITCHES.items():
+        if getattr(args, flag):
+            changes[field] = value
     if args.recompute_advantages is not None:
         changes["recompute_advantages"] = args.recompute_advantages
     for field in ("normalizer_first", "refresh_resets"):

@@ -7,6 +7,7 @@ import pytest
 
 from o2v_jax.config import HParams, TrainConfig
 from o2v_jax.engine import make_train
+from o2v_jax.run import seed_keys
 from o2v_jax.presets import preset
 
 TINY = TrainConfig(env="point_goals", num_envs=8, unroll_length=16, num_minibatches=4, num_epochs=2,
@@ -62,7 +63,6 @@ def test_vmapped_seeds_match_single_runs(single_run):
 def test_a_seed_gets_the_same_key_whatever_the_number_of_seeds():
     # Seed i of a ten-wide run is seed i of a five-wide one (fold_in, not split): what is left
     # between two such runs is float rounding of the wider vmap, which RL amplifies over 1M steps.
-    from o2v_jax.run import seed_keys
     five, ten = (np.asarray(jax.random.key_data(seed_keys(replace(TINY, num_seeds=n)))) for n in (5, 10))
     np.testing.assert_array_equal(ten[:5], five)
     assert len(np.unique(ten, axis=0)) == 10
