@@ -19,8 +19,10 @@ case "$STEP:$DEV" in
   orth2:*) m1m orth2 --tasks humanoidstandup --algos o2v ;;
   hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppo} ;;   # then hsu dac, hsu ppoc, hsu ahp
   hum:*) m1m hum --tasks humanoid --algos ${2:-o2v} ;;          # then hum ppo, dac, ppoc, ahp
-  # reacher's 2M-step pairs: 90-170 s each (cartpole's o2v 168 s, reacher's ppo 91 s); then tr cheetah
-  tr:*) timeout ${T:-540} python -m experiments.transfer --pairs ${2:-reacher} --algos o2v dac --seeds 10 --out $OUT/t.json --runs-dir /tmp/truns ;;
+  # cartpole and reacher are done (2M-step pairs took 90-170 s: reacher o2v 155 s); cheetah's may pass one call:
+  # the same step again on the still-warm machine resumes a cut pair from /tmp/truns (reacher dac, session 25);
+  # ALGOS="ppo" picks others
+  tr:*) timeout ${T:-540} python -m experiments.transfer --pairs ${2:-cheetah} --algos ${ALGOS:-o2v dac} --seeds 10 --out $OUT/t.json --runs-dir /tmp/truns ;;
   flags:*)
     SP=$(python -c "import jaxlib,os;print(os.path.dirname(os.path.dirname(jaxlib.__file__)))")
     for f in $(find $SP/jaxlib $SP/jax_plugins $SP/jax_cuda* -name '*.so*' 2>/dev/null); do strings $f | grep -oE 'xla_gpu_[a-z0-9_]*(split|gemm|autotun|command_buffer)[a-z0-9_]*'; done | sort -u > $OUT/xla_flags.txt; wc -l $OUT/xla_flags.txt
