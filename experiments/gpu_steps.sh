@@ -20,8 +20,8 @@ case "$STEP:$DEV" in
   hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppo} ;;   # then hsu dac, hsu ppoc, hsu ahp
   hum:*) m1m hum --tasks humanoid --algos ${2:-o2v} ;;          # then hum ppo, dac, ppoc, ahp
   # cartpole and reacher are done (2M-step pairs took 90-170 s: reacher o2v 155 s); cheetah's may pass one call:
-  # the same step again on the still-warm machine resumes a cut pair from /tmp/truns (reacher dac, session 25);
-  # ALGOS="ppo" picks others
+  # on the still-warm machine `ALGOS=dac bash experiments/gpu_steps.sh tr PAIR` resumes a cut pair from /tmp/truns
+  # (reacher dac, session 25: $OUT starts empty, so name only the cut agent); ALGOS picks the agents
   tr:*) timeout ${T:-540} python -m experiments.transfer --pairs ${2:-cheetah} --algos ${ALGOS:-o2v dac} --seeds 10 --out $OUT/t.json --runs-dir /tmp/truns ;;
   flags:*)
     SP=$(python -c "import jaxlib,os;print(os.path.dirname(os.path.dirname(jaxlib.__file__)))")
