@@ -7,8 +7,8 @@ import pytest
 
 from o2v_jax.config import HParams, TrainConfig
 from o2v_jax.engine import make_train
-from o2v_jax.run import seed_keys
 from o2v_jax.presets import preset
+from o2v_jax.run import seed_keys
 
 TINY = TrainConfig(env="point_goals", num_envs=8, unroll_length=16, num_minibatches=4, num_epochs=2,
                    episode_length=20, total_steps=8 * 16 * 4, iterations_per_chunk=2, num_options=3,
