@@ -13,7 +13,6 @@ matplotlib is installed: `pip install -e '.[bench]'`).
 """
 
 import argparse
-import importlib.metadata
 import json
 import sys
 import time
@@ -249,17 +248,6 @@ DIAGNOSTIC_PANELS = (("action_std", "policy std (pre-tanh), training batch"),
                      ("action_entropy", "policy entropy estimate"))
 
 
-def versions() -> dict:
-    names = ("jax", "jaxlib", "flax", "optax", "brax", "mujoco", "mujoco-mjx", "o2v_jax")
-    out = {}
-    for n in names:
-        try:
-            out[n] = importlib.metadata.version(n)
-        except importlib.metadata.PackageNotFoundError:
-            out[n] = None
-    return out
-
-
 def load_earlier(out: Path, record: dict) -> dict | None:
     """The finished runs of an earlier call with the same env, steps, device and settings, if any.
 
@@ -344,10 +332,12 @@ def main(argv=None) -> int:
         return 2
     import jax
 
+    from o2v_jax.provenance import host, versions
+
     device = jax.devices()[0].device_kind
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    record = {"env": args.env, "steps": args.steps, "device": device, "versions": versions(),
+    record = {"env": args.env, "steps": args.steps, "device": device, "versions": versions(), "host": host(),
               "brax_settings": brax_settings(args), "ours_config": ours_record(args),
               "results": {"ours": {}, "brax": {}}}
     earlier = load_earlier(out, record)

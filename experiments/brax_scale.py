@@ -148,10 +148,10 @@ def main(argv=None) -> int:
         return 2
     import jax
 
-    from benchmarks.brax_parity import versions
+    from o2v_jax.provenance import host, versions
 
     record = load(out, jax.devices()[0].device_kind, steps)
-    record["versions"] = versions()
+    record["versions"], record["host"] = versions(), host()
     for seed in range(args.seeds):
         for env in args.envs:
             for algo in args.algos:

@@ -178,6 +178,12 @@ def config_record(config) -> dict:
     return {"config": to_dict(config)}
 
 
+def provenance_record(summary: dict) -> dict:
+    """The package versions and host of the run behind a row (absent from runs before session 27),
+    since a rerun on another host or stack is a fresh draw, not a replay."""
+    return {key: summary[key] for key in ("versions", "host") if key in summary}
+
+
 def same_config(row: dict, config) -> bool:
     """Whether a stored row trained `config`, its step budget aside (`up_to_date` lets a longer
     run answer a shorter one). Rows written before rows recorded their config (sessions 1-21)
@@ -288,7 +294,7 @@ def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
         "resumed_from_step": summary["resumed_from_step"],
         "compile_s": summary["compile_s"], "sps_train": summary["sps_train"],
         **({"set": sorted(args.set)} if args.set else {}),
-        **init_record(config), **config_record(config),
+        **init_record(config), **config_record(config), **provenance_record(summary),
     }
 
 

@@ -22,8 +22,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from experiments.mujoco_1m import (config_record, cut_off, final_returns, fmt, init_record, mean_curve, mean_se,
-                                   merge_files, o2v_init_of, train_or_resume, up_to_date, write_record,
-                                   write_section)
+                                   merge_files, o2v_init_of, provenance_record, train_or_resume, up_to_date,
+                                   write_record, write_section)
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "transfer.json"
@@ -105,7 +105,7 @@ def run_pair(pair: str, algo: str, args) -> dict:
                   [[r["episode_return_per_seed"][s] for r in records] for s in range(args.seeds)]},
         "wall_s": round(time.perf_counter() - t0, 1), "sps_train": summary["sps_train"],
         "resumed_from_step": summary["resumed_from_step"],
-        **init_record(config), **config_record(config),
+        **init_record(config), **config_record(config), **provenance_record(summary),
     }
 
 

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from o2v_jax import checkpoint, sharding
+from o2v_jax import checkpoint, provenance, sharding
 from o2v_jax.config import ConfigError, TrainConfig, to_dict, validate
 
 # Metrics that are NaN by design when no episode finished inside a chunk.
@@ -387,7 +387,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
         "sps_train": round(chunks_run * steps_per_chunk * config.num_seeds / max(train_time, 1e-9), 1),
         "final_episode_return": None if last_record is None else last_record["episode_return"],
         "final_episode_return_per_seed": None if last_record is None else last_record["episode_return_per_seed"],
-        "jax_version": jax.__version__,
+        "jax_version": jax.__version__, "versions": provenance.versions(), "host": provenance.host(),
     }
     if second_trainer is not None:
         summary["transfer"] = {"task1": config.env, "task2": config.transfer_env, "switch_step": switch_chunk * steps_per_chunk,

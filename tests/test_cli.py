@@ -1,4 +1,7 @@
+import importlib.metadata
 import json
+import os
+import platform
 import subprocess
 import sys
 
@@ -10,7 +13,7 @@ from o2v_jax.train import build_parser, config_from_args
 
 def run_cli(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "o2v_jax.train", *args], capture_output=True, text=True,
-                          cwd=cwd, timeout=300, env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
+                          cwd=cwd, timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})
 
 
 def test_cli_tiny_run_writes_its_files(tmp_path):
@@ -32,6 +35,10 @@ def test_cli_tiny_run_writes_its_files(tmp_path):
     assert (out / "params.msgpack").stat().st_size > 1000
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"] == 1024 and summary["compile_s"] > 0
+    # What the run was made with, so that a rerun elsewhere that disagrees can be told apart.
+    assert summary["versions"]["mujoco-mjx"] == importlib.metadata.version("mujoco-mjx")
+    assert summary["versions"]["jax"] == summary["jax_version"] == importlib.metadata.version("jax")
+    assert summary["host"]["cpu_count"] == os.cpu_count() and summary["host"]["python"] == platform.python_version()
 
 
 @pytest.mark.parametrize(
