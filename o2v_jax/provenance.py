@@ -29,7 +29,7 @@ def versions(packages=PACKAGES) -> dict[str, str | None]:
 def cpu_info(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict:
     """The first processor's model name and which of VECTOR_FLAGS it has, from /proc/cpuinfo;
     the model from `platform.processor()` and no flags where that file is missing (not Linux)."""
-    model, flags = None, []
+    model, flags = None, None  # None until the first processor's line is read
     try:
         text = cpuinfo.read_text()
     except OSError:
@@ -39,10 +39,10 @@ def cpu_info(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict:
         key = key.strip()
         if key == "model name" and model is None:
             model = value.strip()
-        elif key == "flags" and not flags:
+        elif key == "flags" and flags is None:
             present = set(value.split())
             flags = [f for f in VECTOR_FLAGS if f in present]
-    return {"cpu": model or platform.processor() or None, "cpu_vector_flags": flags}
+    return {"cpu": model or platform.processor() or None, "cpu_vector_flags": flags or []}
 
 
 def host() -> dict:

@@ -26,6 +26,12 @@ def test_cpu_info_reads_the_first_processor_and_keeps_only_vector_flags_in_a_fix
     assert info["cpu_vector_flags"] == ["avx", "avx2", "fma", "avx512f", "avx512_fp16"]
 
 
+def test_cpu_info_of_a_first_processor_without_vector_flags_does_not_read_the_second(tmp_path):
+    path = tmp_path / "cpuinfo"
+    path.write_text(CPUINFO.replace("sse2 avx2 avx avx512f fma avx512_fp16", "sse2"))
+    assert provenance.cpu_info(path)["cpu_vector_flags"] == []
+
+
 def test_cpu_info_without_the_file_falls_back_to_platform(tmp_path):
     info = provenance.cpu_info(tmp_path / "missing")
     assert info == {"cpu": platform.processor() or None, "cpu_vector_flags": []}
