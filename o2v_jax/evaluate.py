@@ -5,7 +5,9 @@ auto-reset: an episode ends at termination or the run's time limit), prints mean
 and mean option duration, and writes RUN_DIR/eval.json. `--options greedy|sampled` decides the
 option choice apart from the actions; `--decompose` plays the same episodes with options and
 actions each greedy or sampled (four ways; two for flat PPO) and writes RUN_DIR/eval-modes.json,
-which splits the gap between training returns (all sampled) and the greedy eval in two.
+which splits the gap between training returns (all sampled) and the greedy eval in two. For
+call-and-return options (PPOC, AHP) it splits the option decision as well, into termination
+(terminate where beta > 1/2) and choice (the argmax of pi_O): eight ways.
 """
 
 import argparse
@@ -23,7 +25,8 @@ def episode_rollout(trainer, episodes: int, deterministic: bool = False, record:
     the episode runs), raw obs [T, N, obs], action [T, N, act] and, for MJX tasks, qpos [T, N, nq].
     `deterministic` takes mean actions and, unless `greedy_options` says otherwise, most likely
     options; `modes`, a pair of traced bools [] (greedy actions, greedy options), replaces both,
-    so one compiled rollout plays every mode."""
+    so one compiled rollout plays every mode. Its option part may be a pair itself (greedy
+    termination, greedy choice) for an agent with `split_option_modes`."""
     import jax
     import jax.numpy as jnp
     from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
@@ -75,7 +78,7 @@ def evaluate(run_dir, episodes: int = 10, deterministic: bool = False, seed: int
     `greedy_options` (default: `deterministic`) picks the most likely option apart from the
     actions."""
     greedy_options = deterministic if greedy_options is None else greedy_options
-    record = play(run_dir, step, episodes, seed, lambda has_options: [(deterministic, greedy_options)])[0]
+    record = play(run_dir, step, episodes, seed, lambda agent: [(deterministic, greedy_options)])[0]
     if write:
         (Path(run_dir) / "eval.json").write_text(json.dumps(record, indent=2))
     return record
@@ -84,10 +87,10 @@ def evaluate(run_dir, episodes: int = 10, deterministic: bool = False, seed: int
 def decompose(run_dir, episodes: int = 10, seed: int = 0, step: int | None = None, write: bool = True) -> list:
     """The same episodes (same reset keys) with options and actions each sampled or greedy:
     four eval records, all-sampled first (what training returns measure) and all-greedy last;
-    two for an agent without options. Written to RUN_DIR/eval-modes.json."""
-    def every_mode(has_options):
-        return [(actions, options) for options in ((False, True) if has_options else (False,))
-                for actions in (False, True)]
+    two for an agent without options, eight for call-and-return options (`option_modes`).
+    Written to RUN_DIR/eval-modes.json."""
+    def every_mode(agent):
+        return [(actions, options) for options in option_modes(agent) for actions in (False, True)]
 
     records = play(run_dir, step, episodes, seed, every_mode)
     if write:
@@ -95,8 +98,33 @@ def decompose(run_dir, episodes: int = 10, seed: int = 0, step: int | None = Non
     return records
 
 
+def option_modes(agent) -> tuple:
+    """The option part of every evaluation mode: none for flat PPO; sampled, greedy; and for
+    call-and-return options the two halves between them, as (greedy termination, greedy choice)."""
+    if not hasattr(agent, "num_options"):
+        return (False,)
+    if getattr(agent, "split_option_modes", False):
+        return ((False, False), (True, False), (False, True), (True, True))
+    return (False, True)
+
+
+def option_part(agent, greedy_options):
+    """`greedy_options` (a bool or a pair) as the traced argument `agent.act` gets: a pair of bool
+    arrays for an agent with `split_option_modes`, so that every mode has the same structure and
+    one compiled rollout plays them all; a bool array otherwise."""
+    import jax.numpy as jnp
+
+    if getattr(agent, "split_option_modes", False):
+        pair = greedy_options if isinstance(greedy_options, tuple) else (greedy_options,) * 2
+        return tuple(jnp.asarray(bool(g)) for g in pair)
+    if isinstance(greedy_options, tuple):
+        raise ValueError(f"{type(agent).__name__} does not split its option decision; "
+                         f"got greedy_options={greedy_options}")
+    return jnp.asarray(greedy_options)
+
+
 def play(run_dir, step: int | None, episodes: int, seed: int, modes) -> list:
-    """One eval record per (greedy_actions, greedy_options) pair of `modes(has_options)`, every
+    """One eval record per (greedy_actions, greedy_options) pair of `modes(agent)`, every
     mode on the same episodes (same reset and action keys). The modes are traced arguments of one
     compiled rollout, so several modes compile once."""
     import jax
@@ -111,9 +139,10 @@ def play(run_dir, step: int | None, episodes: int, seed: int, modes) -> list:
     rollout = mode_rollout(run, episodes)
     keys = jax.random.split(jax.random.PRNGKey(seed), run.config.num_seeds)
     records = []
-    for greedy_actions, greedy_options in modes(hasattr(run.trainer.agent, "num_options")):
+    agent = run.trainer.agent
+    for greedy_actions, greedy_options in modes(agent):
         outcome = rollout(run.state.params, run.state.obs_stats, keys,
-                          (jnp.asarray(greedy_actions), jnp.asarray(greedy_options)))
+                          (jnp.asarray(greedy_actions), option_part(agent, greedy_options)))
         records.append(eval_record(run, episodes, greedy_actions, greedy_options, *jax.device_get(outcome)))
     return records
 
@@ -125,16 +154,22 @@ def mode_rollout(run, episodes: int):
     return jax.jit(jax.vmap(episode_rollout(run.trainer, episodes), in_axes=(0, 0, 0, None)))
 
 
-def eval_record(run, episodes: int, deterministic: bool, greedy_options: bool, returns, lengths, segments) -> dict:
-    """The eval record of per-episode returns, lengths and option segments, each [seeds, N]."""
+def eval_record(run, episodes: int, deterministic: bool, greedy_options, returns, lengths, segments) -> dict:
+    """The eval record of per-episode returns, lengths and option segments, each [seeds, N].
+    `greedy_options` is true where the whole option decision was greedy; for an agent with
+    `split_option_modes` the record also names its parts (`greedy_termination`, `greedy_choice`)."""
     import jax
 
-    has_options = hasattr(run.trainer.agent, "num_options")
+    agent = run.trainer.agent
+    has_options = hasattr(agent, "num_options")
+    split = getattr(agent, "split_option_modes", False)
+    termination, choice = greedy_options if isinstance(greedy_options, tuple) else (greedy_options,) * 2
     agent_steps = np.sum(lengths) / run.config.action_repeat
     return {
         "step": run.step, "env": run.config.env, "algo": run.config.algo, "episodes_per_seed": episodes,
-        "deterministic": deterministic and (greedy_options or not has_options),
-        "greedy_actions": deterministic, "greedy_options": greedy_options if has_options else None,
+        "deterministic": deterministic and ((termination and choice) or not has_options),
+        "greedy_actions": deterministic, "greedy_options": (termination and choice) if has_options else None,
+        **({"greedy_termination": termination, "greedy_choice": choice} if split else {}),
         "device": jax.devices()[0].device_kind,
         "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
         "mean_episode_length": float(np.mean(lengths)),
@@ -145,10 +180,15 @@ def eval_record(run, episodes: int, deterministic: bool, greedy_options: bool, r
 
 
 def mode_name(record: dict) -> str:
-    actions = "greedy" if record["greedy_actions"] else "sampled"
+    def way(greedy):
+        return "greedy" if greedy else "sampled"
+
     if record["greedy_options"] is None:
-        return f"actions {actions}"
-    return f"options {'greedy' if record['greedy_options'] else 'sampled'}, actions {actions}"
+        return f"actions {way(record['greedy_actions'])}"
+    if "greedy_termination" in record:
+        return (f"termination {way(record['greedy_termination'])}, choice {way(record['greedy_choice'])}, "
+                f"actions {way(record['greedy_actions'])}")
+    return f"options {way(record['greedy_options'])}, actions {way(record['greedy_actions'])}"
 
 
 def main(argv=None) -> int:
@@ -159,7 +199,8 @@ def main(argv=None) -> int:
     p.add_argument("--options", choices=("greedy", "sampled"), default=None,
                    help="option choice apart from the actions (default: greedy with --deterministic)")
     p.add_argument("--decompose", action="store_true",
-                   help="the same episodes with options and actions each greedy or sampled; writes eval-modes.json")
+                   help="the same episodes with options (for PPOC / AHP: termination and choice) and actions each "
+                        "greedy or sampled; writes eval-modes.json")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the evaluation episodes")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
     args = p.parse_args(argv)
@@ -182,9 +223,10 @@ def main(argv=None) -> int:
         first = records[0]
         print(f"{first['env']} {first['algo']} step {first['step']:,}, {len(first['returns'])} seed(s) x "
               f"{args.episodes} episodes, the same episodes each way:")
+        width = max(len(mode_name(record)) for record in records)
         for record in records:
             duration = record["mean_option_duration"]
-            print(f"  {mode_name(record):<36} return {record['mean_return']:10.2f} +- {record['std_return']:.2f}"
+            print(f"  {mode_name(record):<{width}} return {record['mean_return']:10.2f} +- {record['std_return']:.2f}"
                   f"{'' if duration is None else f', option duration {duration:.2f}'}")
         print(f"wrote {Path(args.run_dir) / 'eval-modes.json'}")
         return 0

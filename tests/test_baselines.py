@@ -12,7 +12,7 @@ from o2v_jax import gae as gae_lib
 from o2v_jax import presets
 from o2v_jax.agents import AGENT_NAMES
 from o2v_jax.agents.ahp import augmented_value, joint_log_prob
-from o2v_jax.agents.common import GaussianHead
+from o2v_jax.agents.common import GaussianHead, OptionCarry, call_and_return
 from o2v_jax.agents.dac import high_policy_probs
 from o2v_jax.agents.ppo import PPONetwork
 from o2v_jax.agents.ppoc import arrival_value
@@ -181,6 +181,44 @@ def test_greedy_options_decide_the_option_apart_from_the_actions(algo):
             np.testing.assert_array_equal(got_extras["option"], want_extras["option"])
             np.testing.assert_allclose(got_action, want_action, rtol=1e-5, atol=1e-6)
     assert traced_act._cache_size() == 1
+
+
+def test_call_and_return_decides_termination_and_choice_apart():
+    """A pair (greedy termination, greedy choice): each half follows its own flag and draws what
+    the all-sampled or all-greedy call draws with the same key (rows at an episode's start show
+    the choice, since they always terminate; the others show the termination)."""
+    batch, num_options = 512, 4
+    beta = jax.random.uniform(jax.random.PRNGKey(0), (batch,))
+    logits = jax.random.normal(jax.random.PRNGKey(1), (batch, num_options))
+    is_first = jnp.arange(batch) % 2 == 0
+    carry = OptionCarry(prev_option=jnp.full((batch,), 3, jnp.int32), is_first=is_first)
+    key = jax.random.PRNGKey(2)
+
+    def decide(mode):
+        terminate, option = call_and_return(beta, logits, carry, key, mode)
+        return np.asarray(terminate) > 0, np.asarray(option)
+
+    first, later = np.asarray(is_first), ~np.asarray(is_first)
+    sampled_term, sampled_option = decide(False)
+    greedy_term, greedy_option = decide(True)
+    want_greedy_term = np.asarray(beta) > 0.5
+    np.testing.assert_array_equal(greedy_term[later], want_greedy_term[later])
+    np.testing.assert_array_equal(greedy_option[first], np.argmax(np.asarray(logits), -1)[first])
+    assert np.all(sampled_term[first]) and np.all(greedy_term[first])
+    # Else the test could not tell the halves apart.
+    assert np.any(sampled_term[later] != greedy_term[later]) and np.any(sampled_option[first] != greedy_option[first])
+
+    for termination in (False, True):
+        for choice in (False, True):
+            term, option = decide((termination, choice))
+            np.testing.assert_array_equal(term[later], (greedy_term if termination else sampled_term)[later])
+            np.testing.assert_array_equal(option[first], (greedy_option if choice else sampled_option)[first])
+            # A row that did not terminate keeps its option.
+            np.testing.assert_array_equal(option[~term], 3)
+            traced_mode = (jnp.asarray(termination), jnp.asarray(choice))
+            traced = jax.jit(call_and_return)(beta, logits, carry, key, traced_mode)
+            np.testing.assert_array_equal(np.asarray(traced[0]) > 0, term)
+            np.testing.assert_array_equal(traced[1], option)
 
 
 def test_flat_ppo_runs_evaluates_and_loads_without_options(tmp_path):

@@ -80,8 +80,9 @@ def test_decompose_plays_the_same_episodes_with_options_and_actions_each_greedy_
     modes = [(r["greedy_options"], r["greedy_actions"]) for r in records]
     assert modes == [(False, False), (False, True), (True, False), (True, True)]
     printed = capsys.readouterr().out
+    width = max(len(evaluate_cli.mode_name(record)) for record in records)
     for record in records:
-        assert f"{evaluate_cli.mode_name(record):<36} return {record['mean_return']:10.2f}" in printed
+        assert f"{evaluate_cli.mode_name(record):<{width}} return {record['mean_return']:10.2f}" in printed
     # The ends of the table are the plain evaluations of the same episodes.
     for record, deterministic in ((records[0], False), (records[-1], True)):
         plain = evaluate_cli.evaluate(trained_run, episodes=EPISODES, deterministic=deterministic, write=False)
@@ -109,6 +110,44 @@ def test_decompose_compiles_one_rollout_for_every_mode(trained_run, monkeypatch)
     records = evaluate_cli.decompose(trained_run, episodes=EPISODES, write=False)
     assert len(records) == 4 and len(rollouts) == 1
     assert rollouts[0]._cache_size() == 1  # the modes are traced: four modes, one program
+
+
+def test_decompose_splits_call_and_return_options_into_termination_and_choice(tmp_path, capsys):
+    """PPOC: eight modes on the same episodes, one program; the all-sampled and all-greedy ends are
+    the plain evaluations, and each half of the option decision changes what is played."""
+    out = tmp_path / "ppoc"
+    config = replace(preset("point_goals", accelerator=False), algo="ppoc", total_steps=4096)
+    train(config, out, RunOptions(progress=False, quiet=True, tensorboard=False))
+    rollouts = []
+    real = evaluate_cli.mode_rollout
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(evaluate_cli, "mode_rollout", lambda *args: rollouts.append(real(*args)) or rollouts[-1])
+        assert evaluate_cli.main([str(out), "--episodes", str(EPISODES), "--decompose"]) == 0
+    assert len(rollouts) == 1 and rollouts[0]._cache_size() == 1
+    records = json.loads((out / "eval-modes.json").read_text())
+    modes = [(r["greedy_termination"], r["greedy_choice"], r["greedy_actions"]) for r in records]
+    assert modes == [(t, c, a) for t, c in ((False, False), (True, False), (False, True), (True, True))
+                     for a in (False, True)]
+    assert [r["greedy_options"] for r in records] == [False] * 6 + [True] * 2
+    printed = capsys.readouterr().out
+    assert "termination greedy, choice sampled, actions sampled" in printed
+    for record, deterministic in ((records[0], False), (records[-1], True)):
+        plain = evaluate_cli.evaluate(out, episodes=EPISODES, deterministic=deterministic, write=False)
+        np.testing.assert_allclose(record["returns"], plain["returns"])
+        assert record["deterministic"] is deterministic
+    # Each half of the option decision changes what is played (actions sampled alike).
+    returns = [np.array(r["returns"]) for r in records[::2]]
+    assert all(not np.allclose(returns[i], returns[j]) for i in range(4) for j in range(i))
+    half = evaluate_cli.evaluate(out, episodes=EPISODES, greedy_options=(True, False), write=False)
+    np.testing.assert_allclose(half["returns"], records[2]["returns"])
+    with pytest.raises(ValueError, match="does not split its option decision"):
+        evaluate_cli.option_part(make_agent("o2v"), (True, False))
+
+
+def make_agent(algo):
+    from o2v_jax.engine import make_train
+
+    return make_train(replace(preset("point_goals", accelerator=False), algo=algo)).agent
 
 
 class EndsAtFirstGoal(PointGoals):

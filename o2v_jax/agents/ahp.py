@@ -6,6 +6,7 @@ value V(s, o_prev) = (1 - beta_{o_prev}(s)) Q(s, o_prev) + beta_{o_prev}(s) sum_
 """
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -40,6 +41,8 @@ class AHPAgent(OptionCriticAgent):
     head: GaussianHead
     obs_size: int
     loss_groups: tuple[str, ...] = ("joint",)
+    # act's greedy_options may be a pair (greedy termination, greedy choice): `call_and_return`.
+    split_option_modes: ClassVar[bool] = True
 
     def act(self, params, obs, carry: OptionCarry, key, deterministic: bool = False,
             greedy_options: bool | None = None):

@@ -28,7 +28,9 @@ class Agent(Protocol):
         """obs [B, obs] -> (action [B, act], extras dict of [B] arrays). `deterministic`: the most
         likely option and the mean action; `greedy_options`, where given, decides the option part
         alone (an option agent's evaluation can then sample one and not the other). Either may be a
-        traced bool [] (`agents.common.choose`): one compiled program then serves every mode."""
+        traced bool [] (`agents.common.choose`): one compiled program then serves every mode. An
+        agent with `split_option_modes` (call-and-return options: PPOC, AHP) also takes a pair
+        (greedy termination, greedy choice) as `greedy_options`."""
 
     def carry_from_option(self, prev_option: jax.Array) -> Carry:
         """The carry of a caller who tracks only the previous option [B] (< 0: episode start);

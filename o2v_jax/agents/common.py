@@ -162,12 +162,16 @@ class PreviousOptionCarry:
 
 def call_and_return(beta_prev, master_logits, carry: OptionCarry, key, deterministic):
     """Terminate o_prev with probability beta_prev [B] (always at an episode's start), then draw
-    from pi_O(.|s) = softmax(master_logits) [B, K]: (terminate [B] float, option [B] int32)."""
+    from pi_O(.|s) = softmax(master_logits) [B, K]: (terminate [B] float, option [B] int32).
+    `deterministic` (a bool, or a traced bool []) makes both decisions greedy (terminate where
+    beta > 1/2, the argmax of pi_O); a pair (greedy termination, greedy choice) decides them apart,
+    which is how `evaluate --decompose` tells which of the two costs a greedy evaluation."""
+    greedy_termination, greedy_choice = deterministic if isinstance(deterministic, tuple) else (deterministic,) * 2
     k_term, k_option = jax.random.split(key)
-    terminate, chosen = choose(
-        deterministic, lambda: (beta_prev > 0.5, jnp.argmax(master_logits, -1).astype(jnp.int32)),
-        lambda: (jax.random.uniform(k_term, beta_prev.shape) < beta_prev,
-                 jax.random.categorical(k_option, master_logits).astype(jnp.int32)))
+    terminate = choose(greedy_termination, lambda: beta_prev > 0.5,
+                       lambda: jax.random.uniform(k_term, beta_prev.shape) < beta_prev)
+    chosen = choose(greedy_choice, lambda: jnp.argmax(master_logits, -1).astype(jnp.int32),
+                    lambda: jax.random.categorical(k_option, master_logits).astype(jnp.int32))
     terminate = terminate | carry.is_first
     option = jnp.where(terminate, chosen, carry.prev_option).astype(jnp.int32)
     return terminate.astype(jnp.float32), option

@@ -10,6 +10,7 @@ steps where it chose, with advantage Q(s, o) - V(s).
 """
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -33,6 +34,8 @@ class PPOCAgent(OptionCriticAgent):
     head: GaussianHead
     obs_size: int
     loss_groups: tuple[str, ...] = ("option", "action")
+    # act's greedy_options may be a pair (greedy termination, greedy choice): `call_and_return`.
+    split_option_modes: ClassVar[bool] = True
 
     def act(self, params, obs, carry: OptionCarry, key, deterministic: bool = False,
             greedy_options: bool | None = None):
