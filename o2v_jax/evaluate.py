@@ -114,9 +114,10 @@ def option_part(agent, greedy_options):
     one compiled rollout plays them all; a bool array otherwise."""
     import jax.numpy as jnp
 
+    from o2v_jax.agents.common import termination_and_choice
+
     if getattr(agent, "split_option_modes", False):
-        pair = greedy_options if isinstance(greedy_options, tuple) else (greedy_options,) * 2
-        return tuple(jnp.asarray(bool(g)) for g in pair)
+        return tuple(jnp.asarray(bool(g)) for g in termination_and_choice(greedy_options))
     if isinstance(greedy_options, tuple):
         raise ValueError(f"{type(agent).__name__} does not split its option decision; "
                          f"got greedy_options={greedy_options}")
@@ -160,10 +161,12 @@ def eval_record(run, episodes: int, deterministic: bool, greedy_options, returns
     `split_option_modes` the record also names its parts (`greedy_termination`, `greedy_choice`)."""
     import jax
 
+    from o2v_jax.agents.common import termination_and_choice
+
     agent = run.trainer.agent
     has_options = hasattr(agent, "num_options")
     split = getattr(agent, "split_option_modes", False)
-    termination, choice = greedy_options if isinstance(greedy_options, tuple) else (greedy_options,) * 2
+    termination, choice = termination_and_choice(greedy_options)
     agent_steps = np.sum(lengths) / run.config.action_repeat
     return {
         "step": run.step, "env": run.config.env, "algo": run.config.algo, "episodes_per_seed": episodes,

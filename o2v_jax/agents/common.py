@@ -160,13 +160,19 @@ class PreviousOptionCarry:
         return option_rollout_metrics(extras, self.num_options)
 
 
+def termination_and_choice(greedy_options) -> tuple:
+    """(greedy termination, greedy choice) of a call-and-return option decision: a pair as given,
+    or one flag for both."""
+    return greedy_options if isinstance(greedy_options, tuple) else (greedy_options, greedy_options)
+
+
 def call_and_return(beta_prev, master_logits, carry: OptionCarry, key, deterministic):
     """Terminate o_prev with probability beta_prev [B] (always at an episode's start), then draw
     from pi_O(.|s) = softmax(master_logits) [B, K]: (terminate [B] float, option [B] int32).
     `deterministic` (a bool, or a traced bool []) makes both decisions greedy (terminate where
     beta > 1/2, the argmax of pi_O); a pair (greedy termination, greedy choice) decides them apart,
     which is how `evaluate --decompose` tells which of the two costs a greedy evaluation."""
-    greedy_termination, greedy_choice = deterministic if isinstance(deterministic, tuple) else (deterministic,) * 2
+    greedy_termination, greedy_choice = termination_and_choice(deterministic)
     k_term, k_option = jax.random.split(key)
     terminate = choose(greedy_termination, lambda: beta_prev > 0.5,
                        lambda: jax.random.uniform(k_term, beta_prev.shape) < beta_prev)
