@@ -167,11 +167,12 @@ def eval_record(run, episodes: int, deterministic: bool, greedy_options, returns
     has_options = hasattr(agent, "num_options")
     split = getattr(agent, "split_option_modes", False)
     termination, choice = termination_and_choice(greedy_options)
+    whole_options = termination and choice
     agent_steps = np.sum(lengths) / run.config.action_repeat
     return {
         "step": run.step, "env": run.config.env, "algo": run.config.algo, "episodes_per_seed": episodes,
-        "deterministic": deterministic and ((termination and choice) or not has_options),
-        "greedy_actions": deterministic, "greedy_options": (termination and choice) if has_options else None,
+        "deterministic": deterministic and (whole_options or not has_options),
+        "greedy_actions": deterministic, "greedy_options": whole_options if has_options else None,
         **({"greedy_termination": termination, "greedy_choice": choice} if split else {}),
         "device": jax.devices()[0].device_kind,
         "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
