@@ -291,7 +291,8 @@ def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
         "final_return": finals, "eval_return": ev["mean_return_per_seed"], "steps_to_90pct": to90,
         "curve": {"step": steps, "return_per_seed": per_seed_curves},
         "params": count_params(config), "wall_s": round(time.perf_counter() - t0, 1),
-        "resumed_from_step": summary["resumed_from_step"],
+        # wall_s times this call only; a resumed run's training wall over all its parts is the run's own
+        "resumed_from_step": summary["resumed_from_step"], "train_wall_s": summary["wall_time_s"],
         "compile_s": summary["compile_s"], "sps_train": summary["sps_train"],
         **({"set": sorted(args.set)} if args.set else {}),
         **init_record(config), **config_record(config), **provenance_record(summary),

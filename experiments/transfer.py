@@ -104,7 +104,7 @@ def run_pair(pair: str, algo: str, args) -> dict:
         "curve": {"step": [r["step"] for r in records], "return_per_seed":
                   [[r["episode_return_per_seed"][s] for r in records] for s in range(args.seeds)]},
         "wall_s": round(time.perf_counter() - t0, 1), "sps_train": summary["sps_train"],
-        "resumed_from_step": summary["resumed_from_step"],
+        "resumed_from_step": summary["resumed_from_step"], "train_wall_s": summary["wall_time_s"],
         **init_record(config), **config_record(config), **provenance_record(summary),
     }
 

@@ -446,6 +446,8 @@ def test_experiment_runs_resume_a_cut_off_run_of_the_same_config_and_redo_any_ot
     assert resumable(config, out) and not resumable(replace(config, num_epochs=2), out)
     summary, records = train_or_resume(config, out)
     assert summary["resumed_from_step"] == 128 and [r["step"] for r in records] == [128, 256, 384]
+    walls = [r["wall_time_s"] for r in records] + [summary["wall_time_s"]]  # the rows' train_wall_s
+    assert walls == sorted(walls) and walls[0] > 0, "the training wall must carry over the cut"
     other = replace(config, num_epochs=2)
     summary, records = train_or_resume(other, out)  # not this run's config: redone from scratch
     assert summary["resumed_from_step"] == 0 and [r["step"] for r in records] == [128, 256, 384]
