@@ -4,6 +4,7 @@
     python -m experiments.mujoco_1m --tasks reacher --algos o2v ppo --seeds 10
     python -m experiments.mujoco_1m --params-only                   # parameter counts, no training
     python -m experiments.mujoco_1m --report                        # tables + plots from the JSON
+    python -m experiments.mujoco_1m --todo                          # pairs still missing, and their commands
     python -m experiments.mujoco_1m --merge side.json               # add another run's --out, then report
     python -m experiments.mujoco_1m --tasks walker2d --algos o2v --set max_action_std=1   # an ablation
 
@@ -299,6 +300,64 @@ def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
     }
 
 
+def stale_fields(row: dict, config) -> list[str]:
+    """The config fields (`hparams.x` for HParams) on which a stored row differs from `config`,
+    the step budget aside; for rows without a recorded config, `o2v_init` if the init differs."""
+    if "config" not in row:
+        return [] if same_init(row, config) else ["o2v_init"]
+    from o2v_jax.config import from_dict, to_dict
+
+    def flat(config_dict):
+        hparams = config_dict.pop("hparams", {})
+        return {**config_dict, **{f"hparams.{k}": v for k, v in hparams.items()}}
+
+    stored, wanted = flat(to_dict(from_dict(row["config"]))), flat(to_dict(config))
+    return sorted(k for k in stored.keys() | wanted.keys() if k != "total_steps" and stored.get(k) != wanted.get(k))
+
+
+def todo(record: dict, tasks, algos, seeds: int, steps: int) -> list[dict]:
+    """What the protocol still lacks, task by task: each (task, algo) pair with no row, fewer
+    seeds or steps than asked, or a config the protocol no longer trains (its differing fields),
+    judged against the protocol's config at the row's own envs per seed (GPU rows have 256, CPU
+    rows 64: both are the protocol). Rows that answer it are left out."""
+    from o2v_jax import presets
+
+    missing = []
+    for task in tasks:
+        for algo in algos:
+            row = record["pairs"].get(pair_key(task, algo))
+            if row is None:
+                missing.append({"task": task, "algo": algo, "why": "no row"})
+                continue
+            # the seed count is judged on its own (a 5-seed row is short, not another config)
+            config = replace(presets.paper(task, algo, row.get("num_envs", PROTOCOL["num_envs_cpu"])),
+                             num_seeds=row["seeds"])
+            why = []
+            if row["seeds"] < seeds:
+                why.append(f"{row['seeds']} of {seeds} seeds")
+            if row["steps"] < steps:
+                why.append(f"{row['steps']:,} of {steps:,} steps")
+            stale = stale_fields(row, config)
+            if stale:
+                why.append("config differs: " + ", ".join(stale))
+            if why:
+                missing.append({"task": task, "algo": algo, "why": "; ".join(why), "device": row["device"]})
+    return missing
+
+
+def print_todo(missing: list[dict], seeds: int) -> None:
+    """The missing pairs and, per task, the command that fills them (one process per task)."""
+    if not missing:
+        print("nothing to do: every pair has a row of the protocol", flush=True)
+        return
+    for m in missing:
+        print(f"{m['task']}/{m['algo']}: {m['why']}" + (f" (row: {m['device']})" if "device" in m else ""))
+    print("\ncommands:")
+    for task in dict.fromkeys(m["task"] for m in missing):
+        algos = " ".join(m["algo"] for m in missing if m["task"] == task)
+        print(f"  python -m experiments.mujoco_1m --tasks {task} --algos {algos} --seeds {seeds}", flush=True)
+
+
 def mean_se(values) -> dict:
     v = np.array([x for x in values if x is not None], float)
     if v.size == 0:
@@ -495,8 +554,8 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.mujoco_1m", description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", nargs="+", default=PROTOCOL["tasks_first"])
-    p.add_argument("--algos", nargs="+", default=PROTOCOL["algos_first"])
+    p.add_argument("--tasks", nargs="+", default=None, help="default: the first batch (configs/mujoco_1m.json)")
+    p.add_argument("--algos", nargs="+", default=None, help="default: the first batch (configs/mujoco_1m.json)")
     p.add_argument("--seeds", type=int, default=PROTOCOL["seeds"])
     p.add_argument("--steps", type=int, default=PROTOCOL["steps"])
     p.add_argument("--num-envs", type=int, default=None, help="envs per seed (default: 256 on a GPU, 64 on a CPU)")
@@ -505,6 +564,9 @@ def main(argv=None) -> int:
     p.add_argument("--runs-dir", default="runs/mujoco_1m")
     p.add_argument("--params-only", action="store_true", help="record parameter counts of every task x algo")
     p.add_argument("--report", action="store_true", help="only rebuild the README table and plots")
+    p.add_argument("--todo", action="store_true",
+                   help="list the pairs of --tasks x --algos (default all ten tasks, all five algos) that have "
+                        "no row of the protocol yet, with the commands that fill them; trains nothing")
     p.add_argument("--merge", nargs="+", metavar="FILE", default=None,
                    help="add the pairs of side files (other runs' --out) to --out, then rebuild the report")
     p.add_argument("--promote", metavar="o2v_init=VALUE", default=None,
@@ -517,6 +579,10 @@ def main(argv=None) -> int:
                         "option_entropy_coef=0: an ablation, "
                         "kept under `ablations` beside the protocol's rows")
     args = p.parse_args(argv)
+    if args.tasks is None:
+        args.tasks = PROTOCOL["tasks_first"] + (PROTOCOL["tasks_rest"] if args.todo else [])
+    if args.algos is None:
+        args.algos = list(ALGOS) if args.todo else PROTOCOL["algos_first"]
     from o2v_jax.agents import AGENT_NAMES
     from o2v_jax.envs import ENV_NAMES
 
@@ -525,6 +591,9 @@ def main(argv=None) -> int:
         print(f"error: unknown task/algo {bad}; tasks: {', '.join(ENV_NAMES)}; algos: {', '.join(AGENT_NAMES)}",
               file=sys.stderr)
         return 2
+    if args.todo:
+        print_todo(todo(load(Path(args.out)), args.tasks, args.algos, args.seeds, args.steps), args.seeds)
+        return 0
     import jax
 
     args.num_envs = protocol_num_envs(args.num_envs)

@@ -473,3 +473,35 @@ def test_a_pair_cut_off_by_a_signal_exits_128_plus_signal_and_says_the_command_r
     err = capsys.readouterr().err
     assert "SIGTERM at step 4,096: checkpoint written" in err and "The same command resumes it" in err
     assert not (tmp_path / "r.json").exists()
+
+
+def test_todo_lists_the_pairs_without_a_row_of_the_protocol_and_why(tmp_path, capsys):
+    """--todo names each (task, algo) pair that has no row, too few seeds or steps, or a config the
+    protocol no longer trains (its differing fields); a row of the protocol at either device's
+    envs per seed answers its pair. Nothing trains."""
+    from experiments import mujoco_1m
+    from o2v_jax import presets
+    from o2v_jax.config import to_dict
+
+    def row(task, algo, num_envs=64, seeds=10, steps=10 ** 6, **changes):
+        config = replace(presets.paper(task, algo, num_envs), num_seeds=seeds, **changes)
+        return {"task": task, "algo": algo, "seeds": seeds, "steps": steps, "num_envs": num_envs,
+                "device": "cpu", "config": to_dict(config), **mujoco_1m.init_record(config)}
+
+    lr = replace(presets.paper("ant", "dac", 64).hparams, learning_rate=1e-3)
+    pairs = {"hopper/o2v": row("hopper", "o2v"), "hopper/ppo": row("hopper", "ppo", num_envs=256),
+             "hopper/dac": row("hopper", "dac", seeds=5), "ant/ppo": row("ant", "ppo", steps=500_000),
+             "ant/dac": row("ant", "dac", hparams=lr),
+             "ant/o2v": {"task": "ant", "algo": "o2v", "seeds": 10, "steps": 10 ** 6, "device": "gpu"}}  # pre-config, LeCun
+    out = tmp_path / "m.json"
+    out.write_text(json.dumps({"pairs": pairs, "param_counts": {}}))
+    missing = mujoco_1m.todo(json.loads(out.read_text()), ["hopper", "ant"], ["o2v", "ppo", "dac"], 10, 10 ** 6)
+    assert {f"{m['task']}/{m['algo']}": m["why"] for m in missing} == {
+        "hopper/dac": "5 of 10 seeds", "ant/o2v": "config differs: o2v_init",
+        "ant/ppo": "500,000 of 1,000,000 steps", "ant/dac": "config differs: hparams.learning_rate"}
+    assert mujoco_1m.main(["--todo", "--tasks", "hopper", "ant", "--algos", "o2v", "ppo", "dac",
+                           "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "--tasks hopper --algos dac --seeds 10" in printed and "--tasks ant --algos o2v ppo dac --seeds 10" in printed
+    assert mujoco_1m.todo({"pairs": {}}, ["hopper"], ["ppo"], 10, 10 ** 6) == [
+        {"task": "hopper", "algo": "ppo", "why": "no row"}]
