@@ -220,7 +220,7 @@ def test_a_row_records_its_config_and_is_rerun_once_any_field_of_it_differs(tmp_
     from experiments import mujoco_1m
 
     monkeypatch.setattr(mujoco_1m, "train_or_resume", lambda config, out: (
-        {"resumed_from_step": 0, "compile_s": 1.0, "sps_train": 1.0, "versions": {"mujoco-mjx": "9.9"},
+        {"resumed_from_step": 0, "wall_time_s": 3.5, "compile_s": 1.0, "sps_train": 1.0, "versions": {"mujoco-mjx": "9.9"},
          "host": {"cpu": "Test CPU"}},
         [{"step": config.total_steps, "episode_return_per_seed": [1.0, 2.0], "episode_count_per_seed": [1, 1]}]))
     monkeypatch.setattr(o2v_jax.evaluate, "evaluate", lambda *a, **k: {"mean_return_per_seed": [1.0, 2.0]})
@@ -228,6 +228,7 @@ def test_a_row_records_its_config_and_is_rerun_once_any_field_of_it_differs(tmp_
     args = argparse.Namespace(num_envs=64, seeds=2, steps=10 ** 6, set=[], eval_episodes=1)
     row = json.loads(json.dumps(mujoco_1m.run_pair("hopper", "ppo", args, tmp_path)))
     assert row["versions"] == {"mujoco-mjx": "9.9"} and row["host"] == {"cpu": "Test CPU"}
+    assert row["train_wall_s"] == 3.5  # the run's own wall over all its parts, not this call's
     assert mujoco_1m.provenance_record({"compile_s": 1.0}) == {}  # a run from before session 27
     config = mujoco_1m.pair_config("hopper", "ppo", args)
     assert row["config"]["obs_clip"] == 10.0 and row["config"]["hparams"]["discount"] == 0.99
