@@ -189,15 +189,7 @@ def same_config(row: dict, config) -> bool:
     """Whether a stored row trained `config`, its step budget aside (`up_to_date` lets a longer
     run answer a shorter one). Rows written before rows recorded their config (sessions 1-21)
     know only their O2V head init, the one default that changed while they were written."""
-    if "config" not in row:
-        return same_init(row, config)
-    from o2v_jax.config import from_dict, to_dict
-
-    # Through from_dict, so a field added after the row was written takes its default (adding a
-    # field keeps the old behaviour as the default), as a run's config.json does on reload.
-    stored, wanted = to_dict(from_dict(row["config"])), to_dict(config)
-    return {k: v for k, v in stored.items() if k != "total_steps"} == \
-        {k: v for k, v in wanted.items() if k != "total_steps"}
+    return not stale_fields(row, config)
 
 
 def up_to_date(old: dict | None, config, device: str) -> bool:
@@ -311,6 +303,8 @@ def stale_fields(row: dict, config) -> list[str]:
         hparams = config_dict.pop("hparams", {})
         return {**config_dict, **{f"hparams.{k}": v for k, v in hparams.items()}}
 
+    # Through from_dict, so a field added after the row was written takes its default (adding a
+    # field keeps the old behaviour as the default), as a run's config.json does on reload.
     stored, wanted = flat(to_dict(from_dict(row["config"]))), flat(to_dict(config))
     return sorted(k for k in stored.keys() | wanted.keys() if k != "total_steps" and stored.get(k) != wanted.get(k))
 
