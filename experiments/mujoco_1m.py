@@ -314,7 +314,7 @@ def todo(record: dict, tasks, algos, seeds: int, steps: int) -> list[dict]:
     seeds or steps than asked, or a config the protocol no longer trains (its differing fields),
     judged against the protocol's config at the row's own envs per seed (GPU rows have 256, CPU
     rows 64: both are the protocol). Rows that answer it are left out."""
-    from o2v_jax import presets
+    import argparse
 
     missing = []
     for task in tasks:
@@ -324,8 +324,8 @@ def todo(record: dict, tasks, algos, seeds: int, steps: int) -> list[dict]:
                 missing.append({"task": task, "algo": algo, "why": "no row"})
                 continue
             # the seed count is judged on its own (a 5-seed row is short, not another config)
-            config = replace(presets.paper(task, algo, row.get("num_envs", PROTOCOL["num_envs_cpu"])),
-                             num_seeds=row["seeds"])
+            config = pair_config(task, algo, argparse.Namespace(
+                num_envs=row.get("num_envs", PROTOCOL["num_envs_cpu"]), seeds=row["seeds"], steps=steps, set=[]))
             why = []
             if row["seeds"] < seeds:
                 why.append(f"{row['seeds']} of {seeds} seeds")
