@@ -13,6 +13,10 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 # O0 takes 35-45% off a point_goals chunk's compile; the tiny programs run up to 2x slower,
 # far less than that saves. Only LLVM's passes change, not the XLA program, and every
 # numerical test passes at both levels.
-# Subprocesses inherit it (test_sharding's device-count flag is appended to it).
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+# XLA's newer CPU fusion emitters cost most of what is left: without them a point_goals chunk
+# compiles in 2.0 s instead of 6.2 and an MJX ant one in 13 s instead of 21 (2 cores, jax
+# 0.10.2), and the tiny programs run as fast; results move by float32 round-off only.
+# Subprocesses inherit both (test_sharding's device-count flag is appended to them).
+for flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"):
+    if flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
