@@ -314,8 +314,6 @@ def todo(record: dict, tasks, algos, seeds: int, steps: int) -> list[dict]:
     seeds or steps than asked, or a config the protocol no longer trains (its differing fields),
     judged against the protocol's config at the row's own envs per seed (GPU rows have 256, CPU
     rows 64: both are the protocol). Rows that answer it are left out."""
-    import argparse
-
     missing = []
     for task in tasks:
         for algo in algos:
