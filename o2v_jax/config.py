@@ -136,6 +136,9 @@ class TrainConfig:
     """Base PRNG seed; seed i of a vmapped run uses fold_in(seed, i)."""
     num_seeds: int = 1
     """Independent seeds trained together under `jax.vmap`."""
+    first_seed: int = 0
+    """Index of the first of them: seed i of the run uses fold_in(seed, first_seed + i), so a run
+    with first_seed=5 trains seeds 5-9, new to a five-seed run of 0-4."""
     transfer_env: str = ""
     """Transfer: the task the run switches to after `transfer_at` steps ('' = no switch); params,
     optimiser, normaliser and options carry over, the envs restart on the new task."""
@@ -247,6 +250,8 @@ def validate(config: TrainConfig) -> None:
             raise ConfigError(f"{name} must be positive, got {getattr(config, name)}")
     if config.iterations_per_chunk < 0:
         raise ConfigError("iterations_per_chunk must be >= 0")
+    if config.first_seed < 0:
+        raise ConfigError(f"first_seed must be >= 0, got {config.first_seed}")
     for name in ("hidden", "critic_hidden"):
         widths = getattr(config, name)
         if not widths or any(h <= 0 for h in widths):

@@ -124,6 +124,15 @@ def option_part(agent, greedy_options):
     return jnp.asarray(greedy_options)
 
 
+def eval_keys(seed: int, config):
+    """One eval key per seed of the run; seeds first_seed.. get the keys that a run of seeds
+    0..first_seed + num_seeds - 1 would give them, so a run of seeds 5-9 does not replay the
+    eval episodes of one of 0-4."""
+    import jax
+
+    return jax.random.split(jax.random.PRNGKey(seed), config.first_seed + config.num_seeds)[config.first_seed:]
+
+
 def play(run_dir, step: int | None, episodes: int, seed: int, modes) -> list:
     """One eval record per (greedy_actions, greedy_options) pair of `modes(agent)`, every
     mode on the same episodes (same reset and action keys). The modes are traced arguments of one
@@ -138,7 +147,7 @@ def play(run_dir, step: int | None, episodes: int, seed: int, modes) -> list:
         raise ConfigError(f"--episodes must be positive, got {episodes}")
     run = load_run(run_dir, step)
     rollout = mode_rollout(run, episodes)
-    keys = jax.random.split(jax.random.PRNGKey(seed), run.config.num_seeds)
+    keys = eval_keys(seed, run.config)
     records = []
     agent = run.trainer.agent
     for greedy_actions, greedy_options in modes(agent):

@@ -26,7 +26,7 @@ MAY_BE_NAN = ("episode_return", "episode_length")
 
 def seed_keys(config: TrainConfig) -> jax.Array:
     base = jax.random.PRNGKey(config.seed)
-    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(config.num_seeds))
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(config.first_seed + jnp.arange(config.num_seeds))
 
 
 def _jsonable(value):

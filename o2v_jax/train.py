@@ -17,7 +17,7 @@ from o2v_jax.config import ACTIVATIONS, ADVANTAGES, KERNEL_INITS, O2V_INITS, UPD
 _CONFIG_FLAGS = {
     "total_steps": int, "num_envs": int, "unroll_length": int, "num_epochs": int, "num_minibatches": int,
     "episode_length": int, "action_repeat": int, "num_options": int, "embed_dim": int, "num_heads": int,
-    "ff_dim": int, "dropout": float, "iterations_per_chunk": int, "seed": int, "num_seeds": int,
+    "ff_dim": int, "dropout": float, "iterations_per_chunk": int, "seed": int, "num_seeds": int, "first_seed": int,
     "gae_horizon": int, "max_action_std": float, "obs_clip": float,
 }
 # flags with choices that set the TrainConfig field of the same name

@@ -47,6 +47,7 @@ def test_cli_tiny_run_writes_its_files(tmp_path):
         (["--env", "antt"], "unknown env 'antt'; valid: ant,"),
         (["--algo", "sac"], "unknown algo 'sac'; valid: ahp, dac, o2v, ppo, ppoc"),
         (["--num-envs", "0"], "num_envs must be positive"),
+        (["--first-seed", "-1"], "first_seed must be >= 0, got -1"),
         (["--num-minibatches", "7"], "not divisible by num_minibatches = 7"),
         (["--embed-dim", "10", "--num-heads", "3"], "not divisible by num_heads"),
         (["--hidden", "64,x"], "--hidden must be comma-separated integers"),

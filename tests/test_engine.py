@@ -7,6 +7,7 @@ import pytest
 
 from o2v_jax.config import HParams, TrainConfig
 from o2v_jax.engine import make_train
+from o2v_jax.evaluate import eval_keys
 from o2v_jax.presets import preset
 from o2v_jax.run import seed_keys
 
@@ -66,6 +67,13 @@ def test_a_seed_gets_the_same_key_whatever_the_number_of_seeds():
     five, ten = (np.asarray(jax.random.key_data(seed_keys(replace(TINY, num_seeds=n)))) for n in (5, 10))
     np.testing.assert_array_equal(ten[:5], five)
     assert len(np.unique(ten, axis=0)) == 10
+    # first_seed=5 gives the second half: a five-seed run that adds seeds 5-9 to one of 0-4
+    later = np.asarray(jax.random.key_data(seed_keys(replace(TINY, num_seeds=5, first_seed=5))))
+    np.testing.assert_array_equal(later, ten[5:])
+    evals = [np.asarray(jax.random.key_data(eval_keys(7, replace(TINY, num_seeds=n, first_seed=f))))
+             for n, f in ((5, 0), (5, 5), (10, 0))]
+    np.testing.assert_array_equal(evals[0], np.asarray(jax.random.key_data(jax.random.split(jax.random.PRNGKey(7), 5))))
+    np.testing.assert_array_equal(evals[1], evals[2][5:])
 
 
 def test_hparams_sweep_vmaps_over_learning_rate():
