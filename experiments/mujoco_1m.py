@@ -257,7 +257,8 @@ def pair_config(task: str, algo: str, args):
     from o2v_jax import presets
     from o2v_jax.config import with_overrides
 
-    config = replace(presets.paper(task, algo, args.num_envs), num_seeds=args.seeds, total_steps=args.steps)
+    config = replace(presets.paper(task, algo, args.num_envs), num_seeds=args.seeds,
+                     first_seed=getattr(args, "first_seed", 0), total_steps=args.steps)
     return with_overrides(config, args.set)
 
 
@@ -267,7 +268,8 @@ def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
     from o2v_jax.evaluate import evaluate
 
     config = pair_config(task, algo, args)
-    out = run_dir(runs_dir, task, algo, tuple(args.set))
+    # seeds 5-9 never resume the checkpoint of seeds 0-4
+    out = run_dir(runs_dir, task, algo, tuple(args.set) + ((f"first_seed={config.first_seed}",) if config.first_seed else ()))
     t0 = time.perf_counter()
     summary, records = train_or_resume(config, out)
     finals = final_returns(records, config.steps_total, PROTOCOL["final_window"])
@@ -288,6 +290,7 @@ def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
         "resumed_from_step": summary["resumed_from_step"], "train_wall_s": summary["wall_time_s"],
         "compile_s": summary["compile_s"], "sps_train": summary["sps_train"],
         **({"set": sorted(args.set)} if args.set else {}),
+        **({"first_seed": config.first_seed} if config.first_seed else {}),
         **init_record(config), **config_record(config), **provenance_record(summary),
     }
 
@@ -333,7 +336,9 @@ def todo(record: dict, tasks, algos, seeds: int, steps: int) -> list[dict]:
             if stale:
                 why.append("config differs: " + ", ".join(stale))
             if why:
-                missing.append({"task": task, "algo": algo, "why": "; ".join(why), "device": row["device"]})
+                # a row short only of seeds is extended (--first-seed) rather than trained again
+                extend = {"first_seed": row["seeds"]} if why == [f"{row['seeds']} of {seeds} seeds"] else {}
+                missing.append({"task": task, "algo": algo, "why": "; ".join(why), "device": row["device"], **extend})
     return missing
 
 
@@ -344,10 +349,11 @@ def print_todo(missing: list[dict], seeds: int) -> None:
         return
     for m in missing:
         print(f"{m['task']}/{m['algo']}: {m['why']}" + (f" (row: {m['device']})" if "device" in m else ""))
-    print("\ncommands:")
-    for task in dict.fromkeys(m["task"] for m in missing):
-        algos = " ".join(m["algo"] for m in missing if m["task"] == task)
-        print(f"  python -m experiments.mujoco_1m --tasks {task} --algos {algos} --seeds {seeds}", flush=True)
+    print("\ncommands (a row short only of seeds gets the rest with --first-seed; --merge appends them):")
+    for task, first in dict.fromkeys((m["task"], m.get("first_seed", 0)) for m in missing):
+        algos = " ".join(m["algo"] for m in missing if (m["task"], m.get("first_seed", 0)) == (task, first))
+        more = f" --first-seed {first} --seeds {seeds - first}" if first else f" --seeds {seeds}"
+        print(f"  python -m experiments.mujoco_1m --tasks {task} --algos {algos}{more}", flush=True)
 
 
 def mean_se(values) -> dict:
@@ -420,10 +426,57 @@ def save(record: dict, path: Path) -> None:
     write_record(record, path, summarize(record["pairs"]))
 
 
+# what each part of a row extended by `--first-seed` keeps of its own run
+PART_FIELDS = ("device", "wall_s", "train_wall_s", "compile_s", "sps_train", "resumed_from_step", "versions", "host")
+
+
+def extend_row(old: dict | None, new: dict) -> dict:
+    """The row of seeds 0..N-1 with a row of seeds N.. (`--first-seed N`) appended: per-seed
+    lists and curves concatenated, wall times summed, each part's own device, timings, versions
+    and host under `parts`. ValueError unless `old` has exactly N seeds of the same task, algo,
+    device, envs, steps, log points and config (for rows without a config, the same O2V init)."""
+    from o2v_jax.config import from_dict, to_dict
+
+    key, first = pair_key(new["task"], new["algo"], tuple(new.get("set", []))), new["first_seed"]
+    if old is None or old["seeds"] != first:
+        have = "no row" if old is None else f"a row of {old['seeds']} seeds"
+        raise ValueError(f"{key}: seeds from {first} on extend a row of {first} seeds; the results have {have}")
+    for field in ("device", "num_envs", "steps", "set"):
+        if old.get(field) != new.get(field):
+            raise ValueError(f"{key}: the rows differ in {field} ({old.get(field)!r} vs {new.get(field)!r})")
+    if old["curve"]["step"] != new["curve"]["step"]:
+        raise ValueError(f"{key}: the rows were logged at different steps")
+    stale = stale_fields(old, replace(from_dict(new["config"]), num_seeds=first, first_seed=0))
+    if stale:
+        raise ValueError(f"{key}: the rows' configs differ in {', '.join(stale)}")
+
+    def part(row, first_seed):
+        return {"first_seed": first_seed, "seeds": row["seeds"], **{k: row[k] for k in PART_FIELDS if k in row}}
+
+    seeds = old["seeds"] + new["seeds"]
+    merged = dict(old, seeds=seeds, parts=old.get("parts", [part(old, 0)]) + [part(new, first)],
+                  wall_s=round(old["wall_s"] + new["wall_s"], 1),
+                  curve={"step": old["curve"]["step"],
+                         "return_per_seed": old["curve"]["return_per_seed"] + new["curve"]["return_per_seed"]},
+                  **{k: old[k] + new[k] for k in ("final_return", "eval_return", "steps_to_90pct")})
+    if "train_wall_s" in old and "train_wall_s" in new:
+        merged["train_wall_s"] = round(old["train_wall_s"] + new["train_wall_s"], 2)
+    else:
+        merged.pop("train_wall_s", None)
+    if "config" in old:
+        merged["config"] = to_dict(replace(from_dict(old["config"]), num_seeds=seeds))
+    return merged
+
+
 def merge(record: dict, side: dict) -> None:
     """Add a side file's pairs (another run's --out: a GPU call's, a second CPU job's) to
-    `record`, replacing pairs of the same key, and its parameter counts (mujoco_1m's files)."""
-    record["pairs"].update(side.get("pairs", {}))
+    `record`, replacing pairs of the same key (a row of seeds N.. from `--first-seed N` extends
+    its pair's row instead), and its parameter counts (mujoco_1m's files). ValueError, with
+    `record` unchanged, if a row of seeds N.. has no row of N seeds to extend."""
+    pairs = dict(record["pairs"])
+    for key, row in side.get("pairs", {}).items():
+        pairs[key] = extend_row(pairs.get(key), row) if row.get("first_seed") else row
+    record["pairs"] = pairs
     if side.get("ablations"):
         record.setdefault("ablations", {}).update(side["ablations"])
     for task, counts in side.get("param_counts", {}).items():
@@ -437,8 +490,12 @@ def merge_files(record: dict, paths) -> bool:
     if missing:
         print(f"error: no such file to merge: {', '.join(missing)}", file=sys.stderr)
         return False
-    for f in paths:
-        merge(record, json.loads(Path(f).read_text()))
+    try:
+        for f in paths:
+            merge(record, json.loads(Path(f).read_text()))
+    except ValueError as err:
+        print(f"error: {err}; nothing merged", file=sys.stderr)
+        return False
     return True
 
 
@@ -550,6 +607,9 @@ def main(argv=None) -> int:
     p.add_argument("--algos", nargs="+", default=None, help="default: the first batch (configs/mujoco_1m.json)")
     p.add_argument("--seeds", type=int, default=PROTOCOL["seeds"])
     p.add_argument("--steps", type=int, default=PROTOCOL["steps"])
+    p.add_argument("--first-seed", type=int, default=0, metavar="N",
+                   help="train seeds N..N+SEEDS-1 (e.g. --first-seed 5 --seeds 5 for a five-seed row): the row "
+                        "extends the pair's row of N seeds, in --out or on --merge")
     p.add_argument("--num-envs", type=int, default=None, help="envs per seed (default: 256 on a GPU, 64 on a CPU)")
     p.add_argument("--eval-episodes", type=int, default=PROTOCOL["eval_episodes"])
     p.add_argument("--out", default=str(RESULTS))
@@ -642,17 +702,29 @@ def main(argv=None) -> int:
 
     device = jax.devices()[0].device_kind
     table = record.setdefault("ablations", {}) if changes else record["pairs"]
+    if args.first_seed:
+        # a row that --first-seed cannot extend is an error now, not after the training
+        short = [k for k in (pair_key(t, a, changes) for t in args.tasks for a in args.algos)
+                 if k in table and table[k].get("first_seed") != args.first_seed and table[k]["seeds"] != args.first_seed]
+        if short:
+            print(f"error: --first-seed {args.first_seed} extends a row of {args.first_seed} seeds; "
+                  + ", ".join(f"{k} has {table[k]['seeds']}" for k in short), file=sys.stderr)
+            return 2
     for task in args.tasks:
         for algo in args.algos:
             key = pair_key(task, algo, changes)
-            if up_to_date(table.get(key), pair_config(task, algo, args), device):
+            old = table.get(key)
+            # a row of seeds N.. answers only a call for seeds N.., never the row of 0..N-1 it extends
+            if old is not None and old.get("first_seed", 0) == args.first_seed \
+                    and up_to_date(old, pair_config(task, algo, args), device):
                 print(f"{key}: already in {out}, skipped", flush=True)
                 continue
             try:
                 r = run_pair(task, algo, args, Path(args.runs_dir))
             except RunInterrupted as err:
                 return cut_off(key, err)
-            table[key] = r
+            extends = args.first_seed and old is not None and old.get("first_seed") != args.first_seed
+            table[key] = extend_row(old, r) if extends else r
             s = mean_se(r["final_return"])
             print(f"{key}: final {fmt(s['mean'])} ± {fmt(s['se'])} (n={s['n']}), eval "
                   f"{fmt(mean_se(r['eval_return'])['mean'])}, {r['wall_s']:.0f}s ({r['sps_train']:,.0f} SPS)",

@@ -503,6 +503,74 @@ def test_todo_lists_the_pairs_without_a_row_of_the_protocol_and_why(tmp_path, ca
     assert mujoco_1m.main(["--todo", "--tasks", "hopper", "ant", "--algos", "o2v", "ppo", "dac",
                            "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "--tasks hopper --algos dac --seeds 10" in printed and "--tasks ant --algos o2v ppo dac --seeds 10" in printed
+    # the 5-seed row is extended by seeds 5-9, the others trained whole
+    assert "--tasks hopper --algos dac --first-seed 5 --seeds 5" in printed
+    assert "--tasks ant --algos o2v ppo dac --seeds 10" in printed
     assert mujoco_1m.todo({"pairs": {}}, ["hopper"], ["ppo"], 10, 10 ** 6) == [
         {"task": "hopper", "algo": "ppo", "why": "no row"}]
+
+
+def test_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_path, monkeypatch, capsys):
+    """A row of seeds N.. (`--first-seed N`) trains in its own run directory and, on --merge or
+    in --out, is appended to the pair's row of seeds 0..N-1: per-seed lists and curves joined,
+    walls summed, each part's provenance kept. A row it cannot extend (no row, another seed
+    count, config, envs) is an error that changes nothing, and in a training call it comes
+    before any training."""
+    import argparse
+
+    import o2v_jax.evaluate
+    from experiments import mujoco_1m
+
+    dirs = []
+
+    def fake_train(config, out):
+        dirs.append(out.name)
+        returns = [float(config.first_seed + s) for s in range(config.num_seeds)]
+        return ({"resumed_from_step": 0, "wall_time_s": 3.0, "compile_s": 1.0, "sps_train": 1.0,
+                 "host": {"cpu": f"CPU {config.first_seed}"}},
+                [{"step": config.total_steps, "episode_return_per_seed": returns, "episode_count_per_seed": [1, 1]}])
+
+    monkeypatch.setattr(mujoco_1m, "train_or_resume", fake_train)
+    monkeypatch.setattr(o2v_jax.evaluate, "evaluate", lambda out, **k: {"mean_return_per_seed": [10.0, 20.0]})
+    monkeypatch.setattr(mujoco_1m, "count_params", lambda config: 10)
+
+    def row(first_seed, **changes):
+        args = argparse.Namespace(num_envs=64, seeds=2, first_seed=first_seed, steps=10 ** 6, set=[], eval_episodes=1)
+        return json.loads(json.dumps(dict(mujoco_1m.run_pair("hopper", "ppo", args, tmp_path), **changes)))
+
+    early, late = row(0), row(2)
+    assert dirs == ["hopper-ppo", "hopper-ppo-first_seed=2"] and late["first_seed"] == 2 and "first_seed" not in early
+    both = mujoco_1m.extend_row(early, late)
+    assert both["seeds"] == 4 and both["final_return"] == [0.0, 1.0, 2.0, 3.0]
+    assert both["eval_return"] == [10.0, 20.0, 10.0, 20.0] and len(both["curve"]["return_per_seed"]) == 4
+    assert [(p["first_seed"], p["seeds"], p["host"]["cpu"]) for p in both["parts"]] == [(0, 2, "CPU 0"), (2, 2, "CPU 2")]
+    assert both["wall_s"] == early["wall_s"] + late["wall_s"] and both["train_wall_s"] == 6.0
+    four = argparse.Namespace(num_envs=64, seeds=4, steps=10 ** 6, set=[])
+    assert mujoco_1m.stale_fields(both, mujoco_1m.pair_config("hopper", "ppo", four)) == []
+    assert mujoco_1m.extend_row(both, dict(row(4), seeds=2))["parts"][-1]["first_seed"] == 4  # a third part
+    lr = dict(late, config=dict(late["config"], hparams=dict(late["config"]["hparams"], learning_rate=1.0)))
+    for old, new, message in [(None, late, "the results have no row"), (early, row(3), "have a row of 2 seeds"),
+                              (early, dict(late, num_envs=128), "differ in num_envs"),
+                              (early, lr, "configs differ in hparams.learning_rate")]:
+        with pytest.raises(ValueError, match=message):
+            mujoco_1m.extend_row(old, new)
+
+    main, side = tmp_path / "m.json", tmp_path / "side.json"
+    main.write_text(json.dumps({"pairs": {"hopper/ppo": early}, "param_counts": {}}))
+    side.write_text(json.dumps({"pairs": {"hopper/ppo": row(3)}}))
+    assert mujoco_1m.main(["--merge", str(side), "--out", str(main)]) == 2
+    assert "nothing merged" in capsys.readouterr().err
+    assert json.loads(main.read_text())["pairs"]["hopper/ppo"]["seeds"] == 2
+    side.write_text(json.dumps({"pairs": {"hopper/ppo": late}}))
+    assert mujoco_1m.main(["--merge", str(side), "--out", str(main)]) == 0
+    merged = json.loads(main.read_text())
+    assert merged["pairs"]["hopper/ppo"]["seeds"] == 4 and merged["summary"]["hopper"]["ppo"]["mean"] == 1.5
+
+    monkeypatch.setattr(mujoco_1m, "run_pair", lambda *a: pytest.fail("must not train"))
+    argv = ["--tasks", "hopper", "--algos", "ppo", "--num-envs", "64", "--out", str(main)]
+    assert mujoco_1m.main(argv + ["--first-seed", "2", "--seeds", "2"]) == 2  # the row has 4 seeds now
+    assert "extends a row of 2 seeds; hopper/ppo has 4" in capsys.readouterr().err
+    monkeypatch.setattr(mujoco_1m, "run_pair", lambda *a: late if a[2].first_seed == 2 else pytest.fail("seeds 0-1"))
+    main.write_text(json.dumps({"pairs": {"hopper/ppo": early}, "param_counts": {}}))
+    assert mujoco_1m.main(argv + ["--first-seed", "2", "--seeds", "2"]) == 0  # extends the row in --out
+    assert json.loads(main.read_text())["pairs"]["hopper/ppo"]["final_return"] == [0.0, 1.0, 2.0, 3.0]
