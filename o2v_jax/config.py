@@ -133,7 +133,7 @@ class TrainConfig:
     iterations_per_chunk: int = 0
     """Iterations per jitted chunk between host logs; 0 picks about 20 log points per run."""
     seed: int = 0
-    """Base PRNG seed; seed i of a vmapped run uses fold_in(seed, i)."""
+    """Base PRNG seed; seed i of a vmapped run uses fold_in(seed, first_seed + i)."""
     num_seeds: int = 1
     """Independent seeds trained together under `jax.vmap`."""
     first_seed: int = 0
