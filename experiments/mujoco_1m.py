@@ -470,15 +470,16 @@ def extend_row(old: dict | None, new: dict) -> dict:
 
 def merge(record: dict, side: dict) -> None:
     """Add a side file's pairs (another run's --out: a GPU call's, a second CPU job's) to
-    `record`, replacing pairs of the same key (a row of seeds N.. from `--first-seed N` extends
-    its pair's row instead), and its parameter counts (mujoco_1m's files). ValueError, with
-    `record` unchanged, if a row of seeds N.. has no row of N seeds to extend."""
-    pairs = dict(record["pairs"])
-    for key, row in side.get("pairs", {}).items():
-        pairs[key] = extend_row(pairs.get(key), row) if row.get("first_seed") else row
-    record["pairs"] = pairs
-    if side.get("ablations"):
-        record.setdefault("ablations", {}).update(side["ablations"])
+    `record`, replacing pairs and ablations of the same key (a row of seeds N.. from
+    `--first-seed N` extends its row instead), and its parameter counts (mujoco_1m's files).
+    ValueError, with `record` unchanged, if a row of seeds N.. has no row of N seeds to extend."""
+    tables = {}
+    for name in ("pairs", "ablations"):
+        if side.get(name):
+            tables[name] = dict(record.get(name, {}))
+            for key, row in side[name].items():
+                tables[name][key] = extend_row(tables[name].get(key), row) if row.get("first_seed") else row
+    record.update(tables)
     for task, counts in side.get("param_counts", {}).items():
         record.setdefault("param_counts", {}).setdefault(task, {}).update(counts)
 

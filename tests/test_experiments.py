@@ -565,6 +565,9 @@ def test_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_path, monke
     assert mujoco_1m.main(["--merge", str(side), "--out", str(main)]) == 0
     merged = json.loads(main.read_text())
     assert merged["pairs"]["hopper/ppo"]["seeds"] == 4 and merged["summary"]["hopper"]["ppo"]["mean"] == 1.5
+    record = {"pairs": {}, "ablations": {"hopper/ppo x=1": early}}
+    mujoco_1m.merge(record, {"ablations": {"hopper/ppo x=1": late}})  # an ablation's row extends the same way
+    assert record["ablations"]["hopper/ppo x=1"]["seeds"] == 4 and record["pairs"] == {}
 
     monkeypatch.setattr(mujoco_1m, "run_pair", lambda *a: pytest.fail("must not train"))
     argv = ["--tasks", "hopper", "--algos", "ppo", "--num-envs", "64", "--out", str(main)]
