@@ -438,8 +438,9 @@ def extend_row(old: dict | None, new: dict) -> dict:
     from o2v_jax.config import from_dict, to_dict
 
     key, first = pair_key(new["task"], new["algo"], tuple(new.get("set", []))), new["first_seed"]
-    if old is None or old["seeds"] != first:
-        have = "no row" if old is None else f"a row of {old['seeds']} seeds"
+    if old is None or old["seeds"] != first or old.get("first_seed", 0):
+        have = "no row" if old is None else f"a row of {old['seeds']} seeds" + (
+            f" from seed {old['first_seed']}" if old.get("first_seed") else "")
         raise ValueError(f"{key}: seeds from {first} on extend a row of {first} seeds; the results have {have}")
     for field in ("device", "num_envs", "steps", "set"):
         if old.get(field) != new.get(field):
@@ -468,6 +469,17 @@ def extend_row(old: dict | None, new: dict) -> dict:
     return merged
 
 
+def put_row(table: dict, key: str, row: dict, alone_ok: bool = False) -> None:
+    """Put a result row under `key`: a row of seeds N.. (`--first-seed N`) extends the row of
+    seeds 0..N-1 there (extend_row), replaces an earlier row of the same seeds N.. (a rerun) and,
+    with `alone_ok` (a side file of these seeds only), stands alone where there is no row; any
+    other row replaces its key's."""
+    old, first = table.get(key), row.get("first_seed", 0)
+    if first and not (old is None and alone_ok) and (old is None or old.get("first_seed", 0) != first):
+        row = extend_row(old, row)
+    table[key] = row
+
+
 def merge(record: dict, side: dict) -> None:
     """Add a side file's pairs (another run's --out: a GPU call's, a second CPU job's) to
     `record`, replacing pairs and ablations of the same key (a row of seeds N.. from
@@ -478,7 +490,7 @@ def merge(record: dict, side: dict) -> None:
         if side.get(name):
             tables[name] = dict(record.get(name, {}))
             for key, row in side[name].items():
-                tables[name][key] = extend_row(tables[name].get(key), row) if row.get("first_seed") else row
+                put_row(tables[name], key, row)
     record.update(tables)
     for task, counts in side.get("param_counts", {}).items():
         record.setdefault("param_counts", {}).setdefault(task, {}).update(counts)
@@ -724,8 +736,7 @@ def main(argv=None) -> int:
                 r = run_pair(task, algo, args, Path(args.runs_dir))
             except RunInterrupted as err:
                 return cut_off(key, err)
-            extends = args.first_seed and old is not None and old.get("first_seed") != args.first_seed
-            table[key] = extend_row(old, r) if extends else r
+            put_row(table, key, r, alone_ok=True)
             s = mean_se(r["final_return"])
             print(f"{key}: final {fmt(s['mean'])} ± {fmt(s['se'])} (n={s['n']}), eval "
                   f"{fmt(mean_se(r['eval_return'])['mean'])}, {r['wall_s']:.0f}s ({r['sps_train']:,.0f} SPS)",

@@ -548,6 +548,11 @@ def test_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_path, monke
     four = argparse.Namespace(num_envs=64, seeds=4, steps=10 ** 6, set=[])
     assert mujoco_1m.stale_fields(both, mujoco_1m.pair_config("hopper", "ppo", four)) == []
     assert mujoco_1m.extend_row(both, dict(row(4), seeds=2))["parts"][-1]["first_seed"] == 4  # a third part
+    with pytest.raises(ValueError, match="have a row of 2 seeds"):
+        mujoco_1m.extend_row(late, late)  # seeds 2-3 are not the row of seeds 0-1
+    table = {"k": late}
+    mujoco_1m.put_row(table, "k", late)  # a rerun of the same seeds replaces them
+    assert table["k"]["seeds"] == 2
     lr = dict(late, config=dict(late["config"], hparams=dict(late["config"]["hparams"], learning_rate=1.0)))
     for old, new, message in [(None, late, "the results have no row"), (early, row(3), "have a row of 2 seeds"),
                               (early, dict(late, num_envs=128), "differ in num_envs"),
