@@ -430,6 +430,16 @@ def save(record: dict, path: Path) -> None:
 PART_FIELDS = ("device", "wall_s", "train_wall_s", "compile_s", "sps_train", "resumed_from_step", "versions", "host")
 
 
+def not_extendable(key: str, old: dict | None, first: int) -> str:
+    """Why seeds first.. cannot extend `old` ('' if they can): it must be a row of exactly
+    `first` seeds from seed 0. The one test for extend_row and main's check before training."""
+    if old is not None and old["seeds"] == first and not old.get("first_seed", 0):
+        return ""
+    have = "no row" if old is None else f"a row of {old['seeds']} seeds" + (
+        f" from seed {old['first_seed']}" if old.get("first_seed") else "")
+    return f"{key}: seeds from {first} on extend a row of {first} seeds; the results have {have}"
+
+
 def extend_row(old: dict | None, new: dict) -> dict:
     """The row of seeds 0..N-1 with a row of seeds N.. (`--first-seed N`) appended: per-seed
     lists and curves concatenated, wall times summed, each part's own device, timings, versions
@@ -438,10 +448,9 @@ def extend_row(old: dict | None, new: dict) -> dict:
     from o2v_jax.config import from_dict, to_dict
 
     key, first = pair_key(new["task"], new["algo"], tuple(new.get("set", []))), new["first_seed"]
-    if old is None or old["seeds"] != first or old.get("first_seed", 0):
-        have = "no row" if old is None else f"a row of {old['seeds']} seeds" + (
-            f" from seed {old['first_seed']}" if old.get("first_seed") else "")
-        raise ValueError(f"{key}: seeds from {first} on extend a row of {first} seeds; the results have {have}")
+    why = not_extendable(key, old, first)
+    if why:
+        raise ValueError(why)
     for field in ("device", "num_envs", "steps", "set"):
         if old.get(field) != new.get(field):
             raise ValueError(f"{key}: the rows differ in {field} ({old.get(field)!r} vs {new.get(field)!r})")
@@ -717,11 +726,14 @@ def main(argv=None) -> int:
     table = record.setdefault("ablations", {}) if changes else record["pairs"]
     if args.first_seed:
         # a row that --first-seed cannot extend is an error now, not after the training
+        # (no row at all is fine: the row of these seeds then stands alone in --out, as put_row does)
         short = [k for k in (pair_key(t, a, changes) for t in args.tasks for a in args.algos)
-                 if k in table and table[k].get("first_seed") != args.first_seed and table[k]["seeds"] != args.first_seed]
+                 if k in table and table[k].get("first_seed", 0) != args.first_seed
+                 and not_extendable(k, table[k], args.first_seed)]
         if short:
             print(f"error: --first-seed {args.first_seed} extends a row of {args.first_seed} seeds; "
-                  + ", ".join(f"{k} has {table[k]['seeds']}" for k in short), file=sys.stderr)
+                  + ", ".join(f"{k} has {table[k]['seeds']}" + (f" from seed {table[k]['first_seed']}"
+                              if table[k].get("first_seed") else "") for k in short), file=sys.stderr)
             return 2
     for task in args.tasks:
         for algo in args.algos:

@@ -582,3 +582,8 @@ def test_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_path, monke
     main.write_text(json.dumps({"pairs": {"hopper/ppo": early}, "param_counts": {}}))
     assert mujoco_1m.main(argv + ["--first-seed", "2", "--seeds", "2"]) == 0  # extends the row in --out
     assert json.loads(main.read_text())["pairs"]["hopper/ppo"]["final_return"] == [0.0, 1.0, 2.0, 3.0]
+    # a row of 2 seeds that itself starts at seed 1 cannot take seeds 2.. either: refused before training
+    monkeypatch.setattr(mujoco_1m, "run_pair", lambda *a: pytest.fail("must not train"))
+    main.write_text(json.dumps({"pairs": {"hopper/ppo": dict(early, first_seed=1)}, "param_counts": {}}))
+    assert mujoco_1m.main(argv + ["--first-seed", "2", "--seeds", "2"]) == 2
+    assert "hopper/ppo has 2 from seed 1" in capsys.readouterr().err
