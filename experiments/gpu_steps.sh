@@ -19,15 +19,15 @@ case "$STEP:$DEV" in
   orth2:*) m1m orth2 --tasks humanoidstandup --algos o2v ;;
   hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppo} ;;   # then hsu dac, hsu ppoc, hsu ahp
   hum:*) m1m hum --tasks humanoid --algos ${2:-o2v} ;;          # then hum ppo, dac, ppoc, ahp
-  # cartpole and reacher are done (2M-step pairs took 90-170 s: reacher o2v 155 s); cheetah's may pass one call:
-  # on the still-warm machine `ALGOS=dac bash experiments/gpu_steps.sh tr PAIR` resumes a cut pair from /tmp/truns
-  # (reacher dac, session 25: $OUT starts empty, so name only the cut agent); ALGOS picks the agents
   # issue 6's Brax-scale rows (one record per device, so H100 only: Brax PPO's ant figures are H100's);
   # seeded from the committed record, whose runs at the same steps are skipped: copy $OUT's file back
   bs:*H100*)
     [ -f experiments/results/brax_scale.json ] && cp experiments/results/brax_scale.json $OUT/
     timeout ${T:-560} python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v ppo brax} --out $OUT/brax_scale.json ;;
   bs:*) echo "bs runs on an H100 only (got $DEV)"; exit 2 ;;
+  # cartpole and reacher are done (2M-step pairs took 90-170 s: reacher o2v 155 s); cheetah's may pass one call:
+  # on the still-warm machine `ALGOS=dac bash experiments/gpu_steps.sh tr PAIR` resumes a cut pair from /tmp/truns
+  # (reacher dac, session 25: $OUT starts empty, so name only the cut agent); ALGOS picks the agents
   tr:*) timeout ${T:-540} python -m experiments.transfer --pairs ${2:-cheetah} --algos ${ALGOS:-o2v dac} --seeds 10 --out $OUT/t.json --runs-dir /tmp/truns ;;
   flags:*)
     SP=$(python -c "import jaxlib,os;print(os.path.dirname(os.path.dirname(jaxlib.__file__)))")
