@@ -430,14 +430,24 @@ def save(record: dict, path: Path) -> None:
 PART_FIELDS = ("device", "wall_s", "train_wall_s", "compile_s", "sps_train", "resumed_from_step", "versions", "host")
 
 
+def seeds_from(row: dict) -> str:
+    """' from seed N' for a row of seeds N.. (`--first-seed N`), '' for a row from seed 0."""
+    return f" from seed {row['first_seed']}" if row.get("first_seed") else ""
+
+
 def not_extendable(key: str, old: dict | None, first: int) -> str:
     """Why seeds first.. cannot extend `old` ('' if they can): it must be a row of exactly
     `first` seeds from seed 0. The one test for extend_row and main's check before training."""
     if old is not None and old["seeds"] == first and not old.get("first_seed", 0):
         return ""
-    have = "no row" if old is None else f"a row of {old['seeds']} seeds" + (
-        f" from seed {old['first_seed']}" if old.get("first_seed") else "")
+    have = "no row" if old is None else f"a row of {old['seeds']} seeds{seeds_from(old)}"
     return f"{key}: seeds from {first} on extend a row of {first} seeds; the results have {have}"
+
+
+def extends(old: dict | None, first: int, alone_ok: bool) -> bool:
+    """Whether put_row makes a row of seeds `first`.. extend `old` (extend_row) rather than
+    replace it: not for seeds from 0, nor a rerun of the same seeds, nor (alone_ok) where no row is."""
+    return bool(first) and not (old is None and alone_ok) and (old is None or old.get("first_seed", 0) != first)
 
 
 def extend_row(old: dict | None, new: dict) -> dict:
@@ -483,8 +493,8 @@ def put_row(table: dict, key: str, row: dict, alone_ok: bool = False) -> None:
     seeds 0..N-1 there (extend_row), replaces an earlier row of the same seeds N.. (a rerun) and,
     with `alone_ok` (a side file of these seeds only), stands alone where there is no row; any
     other row replaces its key's."""
-    old, first = table.get(key), row.get("first_seed", 0)
-    if first and not (old is None and alone_ok) and (old is None or old.get("first_seed", 0) != first):
+    old = table.get(key)
+    if extends(old, row.get("first_seed", 0), alone_ok):
         row = extend_row(old, row)
     table[key] = row
 
@@ -725,15 +735,13 @@ def main(argv=None) -> int:
     device = jax.devices()[0].device_kind
     table = record.setdefault("ablations", {}) if changes else record["pairs"]
     if args.first_seed:
-        # a row that --first-seed cannot extend is an error now, not after the training
-        # (no row at all is fine: the row of these seeds then stands alone in --out, as put_row does)
+        # a row that --first-seed cannot extend is an error now, not after the training (put_row's test)
         short = [k for k in (pair_key(t, a, changes) for t in args.tasks for a in args.algos)
-                 if k in table and table[k].get("first_seed", 0) != args.first_seed
+                 if extends(table.get(k), args.first_seed, alone_ok=True)
                  and not_extendable(k, table[k], args.first_seed)]
         if short:
             print(f"error: --first-seed {args.first_seed} extends a row of {args.first_seed} seeds; "
-                  + ", ".join(f"{k} has {table[k]['seeds']}" + (f" from seed {table[k]['first_seed']}"
-                              if table[k].get("first_seed") else "") for k in short), file=sys.stderr)
+                  + ", ".join(f"{k} has {table[k]['seeds']}{seeds_from(table[k])}" for k in short), file=sys.stderr)
             return 2
     for task in args.tasks:
         for algo in args.algos:
