@@ -97,6 +97,10 @@ class TrainConfig:
     what a one-option O2V's option pass does to its critic; a control for that ablation."""
     bootstrap_truncation: bool = True
     """Bootstrap at time limits (True) or treat them as terminal like the authors (False)."""
+    drop_truncated: bool = False
+    """ppo only: a time-limit step trains nothing (advantage 0, its own value as target) and the
+    step before it bootstraps from the last observation's value, as Brax PPO's truncation mask
+    does; False: it trains as a step that bootstraps from the true final observation."""
     normalize_observations: bool = True
     """Running mean/std normalisation of observations inside the loop."""
     obs_clip: float = 10.0
@@ -292,6 +296,11 @@ def validate(config: TrainConfig) -> None:
         raise ConfigError(f"unknown advantage {config.advantage!r}; valid: {', '.join(ADVANTAGES)}")
     if config.advantage != "gae" and config.algo != "ppo":
         raise ConfigError(f"advantage {config.advantage!r} is flat PPO's; algo {config.algo!r} uses 'gae'")
+    if config.drop_truncated and config.algo != "ppo":
+        raise ConfigError(f"drop_truncated is flat PPO's (Brax PPO's); algo {config.algo!r}")
+    if config.drop_truncated and not config.bootstrap_truncation:
+        raise ConfigError("drop_truncated needs bootstrap_truncation (with time limits terminal, a time limit "
+                          "and a termination look the same)")
     if config.update_carry not in UPDATE_CARRIES:
         raise ConfigError(f"unknown update_carry {config.update_carry!r}; valid: {', '.join(UPDATE_CARRIES)}")
     if config.update_mode not in UPDATE_MODES:

@@ -248,7 +248,8 @@ class Trainer:
         bootstrap = self.agent.bootstrap_values(params, flat(batch.next_obs), extras)
         targets = self.agent.targets(
             batch.reward.T, batch.termination.T, batch.episode_end.T, jax.tree.map(time_major, extras),
-            time_major(bootstrap), hparams, self.config.normalize_advantages)
+            time_major(bootstrap), hparams, self.config.normalize_advantages,
+            **self.dropped_steps(batch.termination.T, batch.episode_end.T))
         targets = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1).reshape(m * h), jax.lax.stop_gradient(targets))
         return Minibatch(obs=obs, action=flat(batch.action), extras=recorded, targets=targets)
 
@@ -292,6 +293,13 @@ class Trainer:
             merged.update(self.diagnostics(params, batch, hparams, jax.random.fold_in(key, len(phases))))
         return params, carry[1], merged
 
+    def dropped_steps(self, termination, episode_end) -> dict:
+        """agent.targets' `truncations` under config.drop_truncated: the episode ends that are
+        not terminations (validate makes termination the true one: bootstrap_truncation)."""
+        if not self.config.drop_truncated:
+            return {}
+        return {"truncations": episode_end * (1.0 - termination)}
+
     def make_batch(self, state: TrainState, traj: Transition) -> Minibatch | Segments:
         """The update's data: steps with targets from the acting parameters, or (with
         recompute_advantages) whole segments whose targets each minibatch step recomputes."""
@@ -310,7 +318,7 @@ class Trainer:
         bootstrap = bootstrap.reshape(traj.reward.shape)
         targets = self.agent.targets(
             reward, termination, gae_cuts(traj.episode_end, cfg.gae_horizon), traj.extras, bootstrap, hp,
-            cfg.normalize_advantages,
+            cfg.normalize_advantages, **self.dropped_steps(traj.termination, traj.episode_end),
         )
         return Minibatch(obs=_flatten_time(obs), action=_flatten_time(traj.action), extras=flat_extras,
                          targets=_flatten_time(targets))

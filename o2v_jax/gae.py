@@ -25,6 +25,7 @@ def gae(
     discount: float | jax.Array,
     gae_lambda: float | jax.Array,
     advantage: str = "gae",
+    truncations: jax.Array | None = None,  # [T, B] 1 where step t hit the time limit; None: keep those steps
 ) -> AdvantageEstimate:
     """lambda-return G_t = r_t + g_t [(1 - l_t) V'_t + l_t G_{t+1}], advantage G_t - V_t.
 
@@ -36,10 +37,18 @@ def gae(
     advantage="brax": Brax PPO's policy advantage r_t + g_t [(1 - c_t) V'_t + c_t G_{t+1}] - V_t
     with c_t = 1 - episode_end_t, i.e. delta_t + discount * A_{t+1} inside an episode: lambda
     is 1 for the first step of the recursion. The value targets stay G_t.
+
+    truncations (Brax PPO's compute_gae truncation mask): a time-limit step t trains nothing:
+    its advantage is 0 and its target its own value, and step t-1 bootstraps from V(x_t)
+    instead of continuing into step t.
     """
     if advantage not in ADVANTAGES:
         raise ValueError(f"unknown advantage {advantage!r}; valid: {', '.join(ADVANTAGES)}")
     dtype = rewards.dtype
+    if truncations is not None:
+        dropped = truncations.astype(dtype)
+        before_dropped = jnp.concatenate([dropped[1:], jnp.zeros_like(dropped[:1])], axis=0)
+        episode_ends = jnp.maximum(episode_ends.astype(dtype), before_dropped)
     discounts = discount * (1.0 - terminations.astype(dtype))
     lambdas = gae_lambda * (1.0 - episode_ends.astype(dtype))
 
@@ -62,7 +71,11 @@ def gae(
     )
     returns = jax.lax.stop_gradient(returns)
     base = returns if advantage == "gae" else jax.lax.stop_gradient(one_step)
-    return AdvantageEstimate(advantages=base - values, returns=returns)
+    advantages = base - values
+    if truncations is not None:
+        returns = jnp.where(dropped > 0, jax.lax.stop_gradient(values), returns)
+        advantages = jnp.where(dropped > 0, 0.0, advantages)
+    return AdvantageEstimate(advantages=advantages, returns=returns)
 
 
 def normalize(x: jax.Array, eps: float = 1e-8) -> jax.Array:

@@ -76,11 +76,11 @@ def brax_ppo(env: str, algo: str = "ppo") -> TrainConfig:
     (recompute_advantages), the policy advantage is r_t + gamma G_{t+1} - V_t (advantage=
     "brax"), not GAE's G_t - V_t, Adam's eps is optax's 1e-8 (adam_eps), the normaliser is
     updated before the update (normalizer_first) and does not clip (obs_clip 0), and every env
-    restarts from its first reset state all run (refresh_resets off). Left different: Brax
-    zeroes the advantage at time-limit steps; here they bootstrap from the true final
-    observation.
+    restarts from its first reset state all run (refresh_resets off), and a time-limit step
+    trains nothing (drop_truncated; Brax's truncation mask).
     `algo` another baseline (dac, ppoc, ahp): the same networks, sizes and optimiser; the
-    recompute only where its values can be recomputed, Brax's advantage only for flat PPO."""
+    recompute only where its values can be recomputed, Brax's advantage and truncation mask
+    only for flat PPO."""
     from o2v_jax.agents import VALUE_RECOMPUTING
 
     base = preset(env, accelerator=True)
@@ -88,7 +88,7 @@ def brax_ppo(env: str, algo: str = "ppo") -> TrainConfig:
                    critic_activation="swish", squash_actions=True, state_dependent_std=True,
                    kernel_init="lecun_uniform", gae_horizon=_BRAX_GAE_HORIZON.get(env, 5),
                    recompute_advantages=algo in VALUE_RECOMPUTING, advantage="brax" if algo == "ppo" else "gae",
-                   adam_eps=1e-8, normalizer_first=True, obs_clip=0.0, refresh_resets=False)
+                   drop_truncated=algo == "ppo", adam_eps=1e-8, normalizer_first=True, obs_clip=0.0, refresh_resets=False)
 
 
 def preset(env: str, accelerator: bool) -> TrainConfig:

@@ -75,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--normalizer-first", action=argparse.BooleanOptionalAction, default=None,
                    help="update the observation normaliser before the update, as Brax PPO does "
                         "(default: on for --preset brax, else after)")
+    p.add_argument("--drop-truncated", action=argparse.BooleanOptionalAction, default=None,
+                   help="ppo: time-limit steps train nothing, as Brax PPO's truncation mask does "
+                        "(default: on for --preset brax, else off: they bootstrap from the final observation)")
     p.add_argument("--refresh-resets", action=argparse.BooleanOptionalAction, default=None,
                    help="fresh initial states for the envs after every chunk (default: on; off for --preset "
                         "brax, whose AutoResetWrapper keeps each env's first)")
@@ -141,7 +144,7 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
             changes[field] = value
     if args.recompute_advantages is not None:
         changes["recompute_advantages"] = args.recompute_advantages
-    for field in ("normalizer_first", "refresh_resets"):
+    for field in ("normalizer_first", "refresh_resets", "drop_truncated"):
         if getattr(args, field) is not None:
             changes[field] = getattr(args, field)
     if args.transfer is not None:

@@ -262,6 +262,15 @@ def test_brax_preset_is_brax_ppo_on_ant():
     undone = config_from_args(build_parser().parse_args(
         ["--preset", "brax", "--no-normalizer-first", "--obs-clip", "5", "--refresh-resets"]), False)
     assert not undone.normalizer_first and undone.obs_clip == 5.0 and undone.refresh_resets
+    # Brax's truncation mask: flat PPO's only, off by default, undone by its flag.
+    assert config.drop_truncated and not dac.drop_truncated and not default.drop_truncated
+    assert not config_from_args(build_parser().parse_args(["--preset", "brax", "--no-drop-truncated"]),
+                                False).drop_truncated
+    with pytest.raises(ConfigError, match="drop_truncated is flat PPO's"):
+        config_from_args(build_parser().parse_args(["--algo", "dac", "--drop-truncated"]), False)
+    with pytest.raises(ConfigError, match="drop_truncated needs bootstrap_truncation"):
+        config_from_args(build_parser().parse_args(["--algo", "ppo", "--drop-truncated",
+                                                    "--no-bootstrap-truncation"]), False)
     with pytest.raises(ConfigError, match="obs_clip must be >= 0"):
         config_from_args(build_parser().parse_args(["--obs-clip", "-1"]), False)
     with pytest.raises(ConfigError, match="preset gpu"):

@@ -318,3 +318,25 @@ def test_refresh_resets_off_keeps_every_envs_first_initial_state():
     state, _ = jax.jit(trainer.train_chunk)(jax.jit(trainer.init)(jax.random.PRNGKey(6)))
     new = jax.jit(trainer.refresh)(state)
     jax.tree.map(np.testing.assert_array_equal, new, state)
+
+
+def test_drop_truncated_without_recompute_zeroes_the_time_limit_steps():
+    """drop_truncated on the once-per-rollout targets: a time-limit step's advantage is 0 and
+    its target its value at acting time; the step before it bootstraps from that value
+    (r + gamma V(x_t)) where the default continues the lambda-return into the dropped step."""
+    config = replace(TINY, algo="ppo", hidden=(8,), critic_hidden=(8,), episode_length=6, normalize_advantages=False,
+                     drop_truncated=True)
+    trainer = make_train(config)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(3))
+    _, traj, _ = jax.jit(trainer.rollout)(state, jax.random.PRNGKey(1))
+    truncated = np.asarray(traj.episode_end * (1.0 - traj.termination))  # [T, B]
+    assert truncated[5].all() and truncated[11].all()  # 6-step episodes in 16 steps
+    shape = traj.reward.shape
+    targets = {k: np.asarray(v).reshape(shape) for k, v in jax.jit(trainer.make_batch)(state, traj).targets.items()}
+    value, reward = np.asarray(traj.extras["value"]), np.asarray(traj.reward) * float(state.hparams.reward_scaling)
+    np.testing.assert_array_equal(targets["action_adv"][truncated > 0], 0.0)
+    np.testing.assert_allclose(targets["action_ret"][truncated > 0], value[truncated > 0], rtol=1e-6)
+    gamma = float(state.hparams.discount)
+    np.testing.assert_allclose(targets["action_ret"][4], reward[4] + gamma * value[5], rtol=1e-5, atol=1e-5)
+    kept = jax.jit(make_train(replace(config, drop_truncated=False)).make_batch)(state, traj).targets
+    assert np.abs(np.asarray(kept["action_ret"]).reshape(shape)[4] - targets["action_ret"][4]).max() > 1e-3

@@ -123,6 +123,36 @@ class GaeTest(parameterized.TestCase):
         np.testing.assert_allclose(out.returns, vs, rtol=1e-4, atol=1e-4)
         np.testing.assert_allclose(out.advantages, adv, rtol=1e-4, atol=1e-4)
 
+    @parameterized.parameters("brax", "gae")
+    def test_dropped_time_limits_are_brax_compute_gae_with_truncations(self, advantage):
+        """truncations: Brax's compute_gae with its truncation mask, at time limits mid-unroll,
+        at the unroll's first and last step, and next to a termination; Brax's advantages for
+        advantage='brax' (GAE's keep their own estimator, only the targets are Brax's)."""
+        from brax.training.agents.ppo.losses import compute_gae
+
+        rng = np.random.default_rng(11)
+        T, B = 8, 4
+        r, v = rng.normal(size=(T, B)), rng.normal(size=(T, B))
+        trunc, term = np.zeros((T, B)), np.zeros((T, B))
+        trunc[3, 0] = trunc[0, 1] = trunc[T - 1, 2] = trunc[5, 3] = 1.0
+        term[2, 0] = term[4, 3] = 1.0
+        boot_last = rng.normal(size=B)
+        # V' is the next step's V inside an episode; at episode ends it is a value Brax never reads.
+        bv = np.concatenate([v[1:], boot_last[None]], 0)
+        ends = np.maximum(trunc, term)
+        bv = np.where(ends > 0, rng.normal(size=(T, B)), bv)
+        args = [jnp.asarray(x, jnp.float32) for x in (r, v, bv, term, ends)]
+        out = gae(*args, 0.97, 0.9, advantage=advantage, truncations=jnp.asarray(trunc, jnp.float32))
+        vs, adv = compute_gae(truncation=jnp.asarray(trunc), termination=jnp.asarray(term), rewards=jnp.asarray(r),
+                              values=jnp.asarray(v), bootstrap_value=jnp.asarray(boot_last), lambda_=0.9,
+                              discount=0.97)
+        np.testing.assert_allclose(out.returns, vs, rtol=1e-4, atol=1e-4)
+        if advantage == "brax":
+            np.testing.assert_allclose(out.advantages, adv, rtol=1e-4, atol=1e-4)
+        np.testing.assert_array_equal(np.asarray(out.advantages)[trunc > 0], 0.0)
+        kept = gae(*args, 0.97, 0.9, advantage=advantage)  # the default: time limits bootstrap from V'
+        assert np.abs(np.asarray(kept.returns) - np.asarray(vs)).max() > 1e-2
+
     def test_unknown_advantage_is_an_error(self):
         z = jnp.zeros((2, 1))
         with self.assertRaisesRegex(ValueError, "unknown advantage 'td'"):

@@ -149,12 +149,10 @@ def test_o2v_recomputes_its_option_values():
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params))
 
 
-def test_brax_preset_ppo_loss_and_gradients_are_brax_compute_ppo_loss():
-    """The whole update loss of `--preset brax` (networks, tanh-normal log-probs, clipped ratio,
-    Brax's advantage standardised per minibatch, value loss against the lambda-returns)
-    against Brax's own `compute_ppo_loss` on Brax's own networks holding our weights, at
-    parameters moved away from the acting ones so that clipping is active. Entropy is off in
-    both: each draws its own sample for its one-sample estimate."""
+def _ours_and_brax_ppo_loss(episode_length=50, **changes):
+    """Our `--preset brax` PPO loss on one rollout's segments and Brax's own `compute_ppo_loss`
+    on Brax's own networks holding our weights (both as value_and_grad), the acting and moved
+    parameters (moved so that clipping is active), and the segments."""
     import flax.linen as nn
     from brax.training import types
     from brax.training.agents.ppo import losses as brax_losses
@@ -162,14 +160,13 @@ def test_brax_preset_ppo_loss_and_gradients_are_brax_compute_ppo_loss():
 
     config = replace(PPO, hidden=(16, 16), critic_hidden=(16, 16), actor_activation="swish",
                      critic_activation="swish", squash_actions=True, state_dependent_std=True,
-                     kernel_init="lecun_uniform", advantage="brax")
+                     kernel_init="lecun_uniform", advantage="brax", episode_length=episode_length, **changes)
     config = replace(config, hparams=replace(config.hparams, action_entropy_coef=0.0, clip_eps=0.3,
                                              reward_scaling=1.0, value_coef=0.5))
     trainer = make_train(config)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     _, traj, _ = jax.jit(trainer.rollout)(state, jax.random.PRNGKey(1))
     batch = jax.jit(trainer.make_batch)(state, traj)  # [S=8 segments, h=4 steps]; statistics at count 0: identity
-    assert float(jnp.max(batch.episode_end)) == 0.0
     hp = state.hparams
     moved = jax.tree.map(lambda p: p + 0.15 * jax.random.normal(jax.random.PRNGKey(7), p.shape), state.params)
 
@@ -183,10 +180,12 @@ def test_brax_preset_ppo_loss_and_gradients_are_brax_compute_ppo_loss():
         return brax_losses.PPONetworkParams(policy=mlp(ours["policy"]), value=mlp(ours["value"]))
 
     acting_logits = trainer.agent.network.apply(state.params, batch.obs)[0]
+    # Brax reads next_observation only at each unroll's last step, which is no episode end here.
+    assert float(jnp.max(batch.episode_end[:, -1])) == 0.0
     data = types.Transition(
         observation=batch.obs, action=jnp.tanh(batch.extras["raw_action"]), reward=batch.reward,
         discount=1.0 - batch.termination, next_observation=batch.next_obs,
-        extras={"state_extras": {"truncation": jnp.zeros_like(batch.reward)},
+        extras={"state_extras": {"truncation": batch.episode_end * (1.0 - batch.termination)},
                 "policy_extras": {"raw_action": batch.extras["raw_action"], "log_prob": batch.extras["action_logp"],
                                   "distribution_params": acting_logits}})
 
@@ -204,7 +203,37 @@ def test_brax_preset_ppo_loss_and_gradients_are_brax_compute_ppo_loss():
                                                   batch.extras["raw_action"]) - batch.extras["action_logp"])
     assert float(jnp.mean(jnp.abs(ratio - 1.0) > 0.3)) > 0.05  # clipping is exercised
     ours_fn, brax_fn = jax.jit(jax.value_and_grad(our_loss)), jax.jit(jax.value_and_grad(brax_loss))
-    for params in (state.params, moved):
-        (our_value, ours), (brax_value, theirs) = ours_fn(params), brax_fn(params)
-        np.testing.assert_allclose(our_value, brax_value, rtol=1e-5, atol=1e-6)
-        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), ours, theirs)
+    return ours_fn, brax_fn, (state.params, moved), batch
+
+
+def _assert_same_loss_and_gradients(ours_fn, brax_fn, params):
+    (our_value, ours), (brax_value, theirs) = ours_fn(params), brax_fn(params)
+    np.testing.assert_allclose(our_value, brax_value, rtol=1e-5, atol=1e-6)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), ours, theirs)
+
+
+def test_brax_preset_ppo_loss_and_gradients_are_brax_compute_ppo_loss():
+    """The whole update loss of `--preset brax` (networks, tanh-normal log-probs, clipped ratio,
+    Brax's advantage standardised per minibatch, value loss against the lambda-returns)
+    against Brax's own `compute_ppo_loss`, at the acting parameters and at moved ones where
+    5%+ of the ratios are clipped. Entropy is off in both: each draws its own sample for its
+    one-sample estimate."""
+    ours_fn, brax_fn, params, batch = _ours_and_brax_ppo_loss()
+    assert float(jnp.max(batch.episode_end)) == 0.0
+    for p in params:
+        _assert_same_loss_and_gradients(ours_fn, brax_fn, p)
+
+
+def test_dropped_time_limits_make_the_loss_brax_compute_ppo_loss_with_truncations():
+    """Episodes of 6 steps put a time limit at step 5 of every env's 8 (inside the second
+    4-step segment): with drop_truncated the loss and its gradients are Brax's with its
+    truncation mask; without, the time-limit steps train and the gradients differ."""
+    ours_fn, brax_fn, params, batch = _ours_and_brax_ppo_loss(episode_length=6, drop_truncated=True)
+    truncated = np.asarray(batch.episode_end * (1.0 - batch.termination))
+    assert truncated.sum() >= 4 and truncated[:, 1].sum() > 0  # time limits, at step 5 = segment step 1
+    for p in params:
+        _assert_same_loss_and_gradients(ours_fn, brax_fn, p)
+    kept_fn, _, _, _ = _ours_and_brax_ppo_loss(episode_length=6)
+    (_, kept), (_, theirs) = kept_fn(params[1]), brax_fn(params[1])
+    gap = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(kept), jax.tree.leaves(theirs)))
+    assert gap > 1e-3, gap

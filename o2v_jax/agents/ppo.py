@@ -70,9 +70,11 @@ class PPOAgent:
     def value_extras(self, params, obs, extras):
         return {"value": self.network.apply(params, obs)[1]}
 
-    def targets(self, rewards, terminations, episode_ends, extras, bootstrap, hparams, normalize: bool):
+    def targets(self, rewards, terminations, episode_ends, extras, bootstrap, hparams, normalize: bool,
+                truncations=None):
+        """truncations: the time-limit steps to drop (config.drop_truncated), else None."""
         est = gae_lib.gae(rewards, extras["value"], bootstrap, terminations, episode_ends, hparams.discount,
-                          hparams.gae_lambda, advantage=self.advantage)
+                          hparams.gae_lambda, advantage=self.advantage, truncations=truncations)
         adv = gae_lib.normalize(est.advantages) if normalize else est.advantages
         return {"action_adv": adv, "action_ret": est.returns}
 
