@@ -46,6 +46,27 @@ def log_record(config: TrainConfig, step: int, wall: float, sps: float, metrics:
     return record
 
 
+def _describe_networks(config: TrainConfig) -> str:
+    """The network line of `describe`: only the sizes and inits that the algorithm has."""
+    actor = f"{config.hidden}/{config.actor_activation or 'tanh'}"
+    critic = f"critic={config.critic_hidden}/{config.critic_activation}"
+    if config.algo == "o2v":
+        return (f"options K={config.num_options} d={config.embed_dim} heads={config.num_heads} ff={config.ff_dim} "
+                f"decoder={actor} {critic} init={config.o2v_init} detach_embeddings={config.detach_embeddings} "
+                f"dropout={config.dropout}")
+    policy = "tanh-gaussian" if config.squash_actions else "gaussian"
+    if config.algo == "ppo":
+        std = "state-dependent" if config.state_dependent_std else "parameter"
+        return f"policy={actor} {policy} std={std} {critic} init={config.kernel_init}"
+    return f"options K={config.num_options} actors={actor} {policy} {critic} init={config.kernel_init}"
+
+
+def _time_limits(config: TrainConfig) -> str:
+    if not config.bootstrap_truncation:
+        return "terminal"
+    return "dropped" if config.drop_truncated else "bootstrapped"
+
+
 def describe(config: TrainConfig, num_devices: int = 1) -> str:
     hp = config.hparams
     hosts = f" processes={jax.process_count()}" if jax.process_count() > 1 else ""
@@ -55,8 +76,11 @@ def describe(config: TrainConfig, num_devices: int = 1) -> str:
         f"  steps={config.steps_total:,} seeds={config.num_seeds} "
         f"num_envs={config.num_envs} unroll={config.unroll_length} batch={config.batch_size} "
         f"minibatch={config.minibatch_size} epochs={config.num_epochs} update={config.update_mode}\n"
-        f"  options K={config.num_options} d={config.embed_dim} heads={config.num_heads} hidden={config.hidden} critic={config.critic_hidden}/{config.critic_activation} "
-        f"detach_embeddings={config.detach_embeddings} dropout={config.dropout}\n"
+        f"  {_describe_networks(config)}\n"
+        f"  targets: advantage={config.advantage} gae_horizon={config.gae_horizon or config.unroll_length} "
+        f"recompute={config.recompute_advantages} time_limits={_time_limits(config)} "
+        f"obs_norm={config.normalize_observations} obs_clip={config.obs_clip} normalizer_first={config.normalizer_first} "
+        f"refresh_resets={config.refresh_resets} adam_eps={config.adam_eps:g}\n"
         f"  lr={hp.learning_rate} clip={hp.clip_eps} discount={hp.discount} lambda={hp.gae_lambda} "
         f"reward_scaling={hp.reward_scaling} option_entropy={hp.option_entropy_coef} "
         f"action_entropy={hp.action_entropy_coef} max_grad_norm={hp.max_grad_norm}\n"

@@ -123,3 +123,23 @@ def test_field_value_overrides_parse_by_field_type_and_reject_unknown_fields():
     assert changed.hparams == HParams(learning_rate=1e-3, discount=0.9, option_entropy_coef=0.0)
     assert changed.max_action_std == 1.0 and changed.num_epochs == 3
     assert with_overrides(base, []) == base
+
+
+def test_the_settings_header_names_what_each_algorithm_has_and_the_data_path():
+    """`describe` (a run's first lines): options only for option algorithms, o2v's own sizes and
+    init, and the target / normaliser switches that tell `--preset brax` from the defaults."""
+    from dataclasses import replace
+
+    from o2v_jax.presets import brax_ppo, preset
+    from o2v_jax.run import describe
+
+    brax = describe(brax_ppo("ant"))
+    assert "options" not in brax and "init=lecun_uniform" in brax and "tanh-gaussian" in brax
+    assert "advantage=brax gae_horizon=5 recompute=True time_limits=dropped" in brax
+    assert "obs_clip=0.0 normalizer_first=True refresh_resets=False adam_eps=1e-08" in brax
+    cpu = preset("ant", accelerator=False)
+    o2v = describe(replace(cpu, num_options=6))
+    assert "options K=6 d=" in o2v and "init=orthogonal detach_embeddings=True" in o2v
+    assert "time_limits=bootstrapped" in o2v and "normalizer_first=False refresh_resets=True" in o2v
+    dac = describe(replace(cpu, algo="dac", num_options=3, bootstrap_truncation=False))
+    assert "options K=3 actors=" in dac and "d=" not in dac and "time_limits=terminal" in dac
