@@ -88,7 +88,8 @@ def brax_ppo(env: str, algo: str = "ppo") -> TrainConfig:
                    critic_activation="swish", squash_actions=True, state_dependent_std=True,
                    kernel_init="lecun_uniform", gae_horizon=_BRAX_GAE_HORIZON.get(env, 5),
                    recompute_advantages=algo in VALUE_RECOMPUTING, advantage="brax" if algo == "ppo" else "gae",
-                   drop_truncated=algo == "ppo", adam_eps=1e-8, normalizer_first=True, obs_clip=0.0, refresh_resets=False)
+                   drop_truncated=algo == "ppo", adam_eps=1e-8, normalizer_first=True, obs_clip=0.0,
+                   refresh_resets=False)
 
 
 def preset(env: str, accelerator: bool) -> TrainConfig:
