@@ -67,6 +67,14 @@ def _time_limits(config: TrainConfig) -> str:
     return "dropped" if config.drop_truncated else "bootstrapped"
 
 
+def _entropy_coefs(config: TrainConfig) -> str:
+    # flat PPO's loss reads only the action coefficient; printing the option one would suggest it acts
+    hp = config.hparams
+    if config.algo == "ppo":
+        return f"entropy={hp.action_entropy_coef}"
+    return f"option_entropy={hp.option_entropy_coef} action_entropy={hp.action_entropy_coef}"
+
+
 def describe(config: TrainConfig, num_devices: int = 1) -> str:
     hp = config.hparams
     hosts = f" processes={jax.process_count()}" if jax.process_count() > 1 else ""
@@ -83,8 +91,7 @@ def describe(config: TrainConfig, num_devices: int = 1) -> str:
         f"normalizer_first={config.normalizer_first} refresh_resets={config.refresh_resets} "
         f"adam_eps={config.adam_eps:g}\n"
         f"  lr={hp.learning_rate} clip={hp.clip_eps} discount={hp.discount} lambda={hp.gae_lambda} "
-        f"reward_scaling={hp.reward_scaling} option_entropy={hp.option_entropy_coef} "
-        f"action_entropy={hp.action_entropy_coef} max_grad_norm={hp.max_grad_norm}\n"
+        f"reward_scaling={hp.reward_scaling} {_entropy_coefs(config)} max_grad_norm={hp.max_grad_norm}\n"
         f"  chunks={config.num_chunks} x {config.chunk_iterations} iterations"
     )
 

@@ -137,9 +137,11 @@ def test_the_settings_header_names_what_each_algorithm_has_and_the_data_path():
     assert "options" not in brax and "init=lecun_uniform" in brax and "tanh-gaussian" in brax
     assert "advantage=brax gae_horizon=5 recompute=True time_limits=dropped" in brax
     assert "obs_clip=0.0 normalizer_first=True refresh_resets=False adam_eps=1e-08" in brax
+    assert "entropy=0.01 " in brax and "option_entropy" not in brax and "action_entropy" not in brax
     cpu = preset("ant", accelerator=False)
     o2v = describe(replace(cpu, num_options=6))
     assert "options K=6 d=" in o2v and "init=orthogonal detach_embeddings=True" in o2v
     assert "time_limits=bootstrapped" in o2v and "normalizer_first=False refresh_resets=True" in o2v
+    assert "option_entropy=" in o2v and "action_entropy=" in o2v
     dac = describe(replace(cpu, algo="dac", num_options=3, bootstrap_truncation=False))
     assert "options K=3 actors=" in dac and "d=" not in dac and "time_limits=terminal" in dac
