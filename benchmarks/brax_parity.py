@@ -304,6 +304,8 @@ def build_args(argv=None) -> argparse.Namespace:
     p.add_argument("--env", default="ant")
     p.add_argument("--steps", type=int, default=60_000_000)
     p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="run seeds first..first+seeds-1 (a deterministic CPU run replays a seed it already has)")
     p.add_argument("--evals", type=int, default=10, help="eval points after the initial one")
     p.add_argument("--num-envs", type=int, default=4096)
     p.add_argument("--batch-size", type=int, default=2048, help="Brax's batch_size (unrolls per minibatch)")
@@ -320,6 +322,9 @@ def build_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     args = build_args(argv)
+    if args.seeds < 1 or args.first_seed < 0:
+        print("error: --seeds must be >= 1 and --first-seed >= 0", file=sys.stderr)
+        return 2
     if (args.batch_size * args.num_minibatches) % args.num_envs:
         print("error: batch_size * num_minibatches must be a multiple of num_envs (Brax's rule)", file=sys.stderr)
         return 2
@@ -346,7 +351,7 @@ def main(argv=None) -> int:
         done = [f"{who} {s}" for who in earlier for s in earlier[who]]
         print(f"continuing {out}: already there: {', '.join(done) or 'nothing'}", flush=True)
     results = record["results"]
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         for who, fn in (("ours", run_ours), ("brax", run_brax)):
             if args.only not in (None, who) or f"seed_{seed}" in results[who]:
                 continue

@@ -122,6 +122,31 @@ def test_brax_settings_for_our_brax_preset_are_brax_published_ant_settings():
     assert brax_settings(ablation) == published and our_config(ablation, 0).num_epochs == 8
 
 
+def test_parity_runs_the_seeds_from_first_seed_and_skips_those_it_has(monkeypatch, tmp_path, capsys):
+    """--first-seed 2 --seeds 2 runs seeds 2 and 3 of both trainers, ours then Brax's per seed,
+    and a second call with --seeds 3 adds seed 4 only; bad counts fail before any run."""
+    from benchmarks import brax_parity
+
+    calls = []
+    fake = lambda who: lambda args, seed: calls.append((who, seed)) or {
+        "curve": [{"step": 0, "eval_return": 1.0}, {"step": args.steps, "eval_return": 2.0 + seed}],
+        "sps_steady": 10.0, "wall_s": 1.0}
+    monkeypatch.setattr(brax_parity, "run_ours", fake("ours"))
+    monkeypatch.setattr(brax_parity, "run_brax", fake("brax"))
+    out = tmp_path / "p.json"
+    small = ["--steps", "1000", "--num-envs", "16", "--batch-size", "8", "--num-minibatches", "4",
+             "--evals", "1", "--out", str(out)]
+    assert brax_parity.main(small + ["--first-seed", "2", "--seeds", "2"]) == 0
+    assert calls == [("ours", 2), ("brax", 2), ("ours", 3), ("brax", 3)]
+    calls.clear()
+    assert brax_parity.main(small + ["--first-seed", "2", "--seeds", "3"]) == 0
+    assert calls == [("ours", 4), ("brax", 4)]
+    assert sorted(json.loads(out.read_text())["results"]["brax"]) == ["seed_2", "seed_3", "seed_4"]
+    assert brax_parity.main(small + ["--seeds", "0"]) == 2
+    assert "--seeds must be >= 1" in capsys.readouterr().err
+    assert brax_parity.main(small + ["--first-seed", "-1"]) == 2
+
+
 def test_throughput_rejects_bad_sizes_and_envs_before_compiling(capsys):
     from benchmarks import throughput
 
