@@ -53,7 +53,9 @@ class Segments(NamedTuple):
     recomputed at every minibatch step (config.recompute_advantages)."""
 
     obs: jax.Array  # [S, h, obs] normalised
-    next_obs: jax.Array  # [S, h, obs] normalised true next observation (before any auto-reset)
+    # [S, h, obs] normalised true next observation (before any auto-reset); [S, 1, obs], the
+    # segment's last, when only that one is read (Trainer.bootstraps_from_next_values)
+    next_obs: jax.Array
     action: jax.Array  # [S, h, act]
     extras: dict  # agent's, [S, h], recorded at acting time
     reward: jax.Array  # [S, h] scaled
@@ -245,10 +247,14 @@ class Trainer:
         time_major = lambda x: jnp.swapaxes(x.reshape((m, h) + x.shape[1:]), 0, 1)  # [m*h, ...] -> [h, m, ...]
         obs, recorded = flat(batch.obs), jax.tree.map(flat, batch.extras)
         extras = dict(recorded, **self.agent.value_extras(params, obs, recorded))
-        bootstrap = self.agent.bootstrap_values(params, flat(batch.next_obs), extras)
+        extras_by_time = jax.tree.map(time_major, extras)
+        if self.bootstraps_from_next_values:
+            bootstrap = self.agent.bootstrap_from_next_values(params, batch.next_obs[:, -1], extras_by_time)
+        else:
+            bootstrap = time_major(self.agent.bootstrap_values(params, flat(batch.next_obs), extras))
         targets = self.agent.targets(
-            batch.reward.T, batch.termination.T, batch.episode_end.T, jax.tree.map(time_major, extras),
-            time_major(bootstrap), hparams, self.config.normalize_advantages,
+            batch.reward.T, batch.termination.T, batch.episode_end.T, extras_by_time,
+            bootstrap, hparams, self.config.normalize_advantages,
             **self.dropped_steps(batch.termination.T, batch.episode_end.T))
         targets = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1).reshape(m * h), jax.lax.stop_gradient(targets))
         return Minibatch(obs=obs, action=flat(batch.action), extras=recorded, targets=targets)
@@ -293,6 +299,17 @@ class Trainer:
             merged.update(self.diagnostics(params, batch, hparams, jax.random.fold_in(key, len(phases))))
         return params, carry[1], merged
 
+    @property
+    def bootstraps_from_next_values(self) -> bool:
+        """Recomputed targets take each step's bootstrap from the next step's value and run the
+        value net on a segment's last next observation only (1/h of those passes), as Brax's
+        compute_gae does. Exact when no episode end's own bootstrap is read: time limits
+        dropped (drop_truncated) or terminal (no bootstrap_truncation), so every end is either
+        discounted to 0 or trains nothing; inside an episode V(x'_t) is V(x_{t+1})."""
+        cfg = self.config
+        return (cfg.recompute_advantages and hasattr(self.agent, "bootstrap_from_next_values")
+                and (cfg.drop_truncated or not cfg.bootstrap_truncation))
+
     def dropped_steps(self, termination, episode_end) -> dict:
         """agent.targets' `truncations` under config.drop_truncated: the episode ends that are
         not terminations (validate makes termination the true one: bootstrap_truncation)."""
@@ -310,7 +327,9 @@ class Trainer:
         reward = traj.reward * hp.reward_scaling
         if cfg.recompute_advantages:
             seg = lambda x: to_segments(x, cfg.gae_horizon)
-            return Segments(obs=seg(obs), next_obs=seg(next_obs), action=seg(traj.action),
+            # Only the segments' last next observations when no other is read: less to shuffle.
+            next_obs = seg(next_obs)[:, -1:] if self.bootstraps_from_next_values else seg(next_obs)
+            return Segments(obs=seg(obs), next_obs=next_obs, action=seg(traj.action),
                             extras=jax.tree.map(seg, traj.extras), reward=seg(reward),
                             termination=seg(termination), episode_end=seg(traj.episode_end))
         flat_extras = _flatten_time(traj.extras)

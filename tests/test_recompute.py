@@ -237,3 +237,63 @@ def test_dropped_time_limits_make_the_loss_brax_compute_ppo_loss_with_truncation
     (_, kept), (_, theirs) = kept_fn(params[1]), brax_fn(params[1])
     gap = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(kept), jax.tree.leaves(theirs)))
     assert gap > 1e-3, gap
+
+
+def _targets_both_ways(config, monkeypatch, edit=lambda b: b):
+    """as_minibatch's targets at moved params, with the next-value bootstraps and with the
+    value net on every next observation (the general path, forced), on one rollout's segments."""
+    from o2v_jax.engine import Trainer
+
+    trainer = make_train(config)
+    state = trainer.init(jax.random.PRNGKey(0))
+    _, traj, _ = trainer.rollout(state, jax.random.PRNGKey(1))
+    params = jax.tree.map(lambda p: p + 0.2 * jax.random.normal(jax.random.PRNGKey(3), p.shape), state.params)
+    fast_batch = edit(trainer.make_batch(state, traj))
+    fast = trainer.as_minibatch(params, fast_batch, state.hparams).targets
+    monkeypatch.setattr(Trainer, "bootstraps_from_next_values", property(lambda self: False))
+    full_batch = edit(trainer.make_batch(state, traj))
+    full = trainer.as_minibatch(params, full_batch, state.hparams).targets
+    return fast_batch, full_batch, fast, full
+
+
+@pytest.mark.parametrize("changes", [dict(drop_truncated=True), dict(bootstrap_truncation=False)],
+                         ids=["dropped", "terminal"])
+def test_next_value_bootstraps_give_the_same_targets_where_no_end_bootstraps(changes, monkeypatch):
+    """With time limits dropped or terminal, bootstrapping step t from the recomputed V(x_{t+1})
+    and running the value net on each segment's last next observation only gives the targets of
+    the value net on every next observation: 6-step episodes put a time limit inside a segment,
+    and a termination set by hand at another step."""
+    config = replace(PPO, episode_length=6, advantage="brax", **changes)
+    assert make_train(config).bootstraps_from_next_values
+    terminate = lambda b: b._replace(termination=b.termination.at[2, 0].set(1.0),
+                                     episode_end=b.episode_end.at[2, 0].set(1.0))
+    fast_batch, full_batch, fast, full = _targets_both_ways(config, monkeypatch, terminate)
+    assert fast_batch.next_obs.shape == (8, 1, 4) and full_batch.next_obs.shape == (8, 4, 4)
+    ends = np.asarray(full_batch.episode_end)
+    assert ends[:, 1].sum() >= 4 and ends[:, :-1].sum() > ends[:, 1].sum()  # time limits and a termination inside
+    for k in ("action_adv", "action_ret"):
+        np.testing.assert_allclose(fast[k], full[k], rtol=1e-5, atol=1e-5)
+
+
+def test_time_limits_that_bootstrap_keep_the_value_net_on_every_next_observation(monkeypatch):
+    """A bootstrapped time limit reads V(final observation), which the next step's value (of
+    the reset state) is not, so the shortcut is off there and would change the targets."""
+    config = replace(PPO, episode_length=6)
+    assert not make_train(config).bootstraps_from_next_values
+    assert not make_train(replace(config, algo="o2v", num_options=2, bootstrap_truncation=False)).bootstraps_from_next_values
+    assert not make_train(replace(config, recompute_advantages=False, drop_truncated=True)).bootstraps_from_next_values
+    trainer = make_train(config)
+    state = trainer.init(jax.random.PRNGKey(0))
+    _, traj, _ = trainer.rollout(state, jax.random.PRNGKey(1))
+    batch = trainer.make_batch(state, traj)
+    assert batch.next_obs.shape == (8, 4, 4)
+    m, h = batch.reward.shape
+    flat = lambda x: x.reshape((m * h,) + x.shape[2:])
+    values = trainer.agent.value_extras(state.params, flat(batch.obs), {})
+    shortcut = trainer.agent.bootstrap_from_next_values(
+        state.params, batch.next_obs[:, -1], {"value": values["value"].reshape(m, h).T})
+    full = trainer.agent.bootstrap_values(state.params, flat(batch.next_obs), {}).reshape(m, h).T
+    truncated = np.asarray((batch.episode_end * (1 - batch.termination)).T) > 0
+    inside = np.asarray(batch.episode_end.T) == 0
+    np.testing.assert_allclose(np.asarray(shortcut)[inside], np.asarray(full)[inside], rtol=1e-5, atol=1e-5)
+    assert truncated.any() and np.abs(np.asarray(shortcut) - np.asarray(full))[truncated].min() > 1e-4

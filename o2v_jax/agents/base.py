@@ -46,6 +46,11 @@ class Agent(Protocol):
         """Optional: the value entries of `extras` [N] recomputed at `params` (what `targets`
         reads), for config.recompute_advantages; agents without it cannot use that option."""
 
+    def bootstrap_from_next_values(self, params: Params, last_next_obs: jax.Array, extras: dict) -> jax.Array:
+        """Optional: segments' bootstraps [h, S] from the recomputed `extras` [h, S] one step on
+        and the value of each segment's last next observation [S, obs]; used where no episode
+        end's own bootstrap is read (`Trainer.bootstraps_from_next_values`)."""
+
     def targets(self, rewards, terminations, episode_ends, extras, bootstrap, hparams, normalize) -> dict:
         """[T, B] advantages and returns for each policy of the agent."""
 

@@ -67,6 +67,12 @@ class PPOAgent:
     def bootstrap_values(self, params, next_obs, extras):
         return self.network.apply(params, next_obs)[1]
 
+    def bootstrap_from_next_values(self, params, last_next_obs, extras):
+        """Segments' bootstraps [h, S] from their values (`extras`, time-major [h, S]) one step
+        on, and the value of each segment's last next observation [S, obs] at its end."""
+        last = self.network.apply(params, last_next_obs)[1]
+        return jnp.concatenate([extras["value"][1:], last[None]], axis=0)
+
     def value_extras(self, params, obs, extras):
         return {"value": self.network.apply(params, obs)[1]}
 
