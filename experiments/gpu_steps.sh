@@ -1,5 +1,6 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
 # from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else orth.
+# T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
 # Each step fits one 600 s call with its setup; a 1M-step pair of 10 seeds x 256 envs took 190-360 s
 # on one H100/H200 (halfcheetah O2V 241 s, humanoidstandup O2V 357 s), so a humanoid step is one
 # pair, and a warm machine (30 s idle) takes the next step without a new start.
@@ -13,7 +14,7 @@ m1m() { timeout ${T:-540} python -m experiments.mujoco_1m --seeds 10 --out $OUT/
 case "$STEP:$DEV" in
   auto:*H100*|parity:*)
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
-    timeout 545 python -m benchmarks.brax_parity --seeds 3 --only ours --out $OUT/brax_parity.json ;;
+    timeout ${T:-545} python -m benchmarks.brax_parity --seeds ${SEEDS:-3} --only ours --out $OUT/brax_parity.json ;;
   # the two GPU O2V rows predate the orthogonal init: orth reruns halfcheetah's, orth2 humanoidstandup's
   auto:*|orth:*) m1m orth --tasks halfcheetah --algos o2v ;;
   orth2:*) m1m orth2 --tasks humanoidstandup --algos o2v ;;
