@@ -280,7 +280,8 @@ def test_time_limits_that_bootstrap_keep_the_value_net_on_every_next_observation
     the reset state) is not, so the shortcut is off there and would change the targets."""
     config = replace(PPO, episode_length=6)
     assert not make_train(config).bootstraps_from_next_values
-    assert not make_train(replace(config, algo="o2v", num_options=2, bootstrap_truncation=False)).bootstraps_from_next_values
+    o2v = replace(config, algo="o2v", num_options=2, bootstrap_truncation=False)
+    assert not make_train(o2v).bootstraps_from_next_values  # its bootstraps are option values
     assert not make_train(replace(config, recompute_advantages=False, drop_truncated=True)).bootstraps_from_next_values
     trainer = make_train(config)
     state = trainer.init(jax.random.PRNGKey(0))
