@@ -271,3 +271,21 @@ def test_brax_training_losses_map_to_our_diagnostics_by_hand():
                    "policy_loss": -0.1, "total_loss": 199.93}
     assert brax_training_diagnostics({"eval/episode_reward": 0.0}, entropy_cost=1e-2) == {}
     assert brax_training_diagnostics({"training/v_loss": float("nan")}, 1e-2) == {"action_value_loss": None}
+
+
+def test_recompute_cost_compares_both_bootstrap_paths_and_restores_the_shortcut(capsys):
+    """The benchmark's next-value program must do less work than the general one (fewer FLOPs by
+    XLA's count), both must time, and the engine's switch must be back afterwards; bad sizes and
+    envs fail before any compile."""
+    from benchmarks import recompute_cost
+    from o2v_jax.engine import Trainer
+
+    before = Trainer.bootstraps_from_next_values
+    out = recompute_cost.measure("point_goals", num_envs=16, iterations=1, reps=1)
+    assert Trainer.bootstraps_from_next_values is before
+    assert 0 < out["next_value"]["update_gflop"] < out["full"]["update_gflop"]
+    assert out["full"]["sps"] > 0 and out["next_value"]["sps"] > 0 and len(out["full"]["times"]) == 1
+    assert recompute_cost.main(["--num-envs", "0"]) == 2
+    assert "must be positive" in capsys.readouterr().err
+    assert recompute_cost.main(["--env", "no_such_env"]) == 2
+    assert "unknown env" in capsys.readouterr().err
