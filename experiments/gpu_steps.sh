@@ -35,6 +35,8 @@ case "$STEP:$DEV" in
     for f in $(find $SP/jaxlib $SP/jax_plugins $SP/jax_cuda* -name '*.so*' 2>/dev/null); do strings $f | grep -oE 'xla_gpu_[a-z0-9_]*(split|gemm|autotun|command_buffer)[a-z0-9_]*'; done | sort -u > $OUT/xla_flags.txt; wc -l $OUT/xla_flags.txt
     timeout 250 python -m benchmarks.throughput --algos o2v --no-brax --out-dir $OUT/default
     XLA_FLAGS=--xla_gpu_enable_triton_gemm=false timeout 250 python -m benchmarks.throughput --algos o2v --no-brax --out-dir $OUT/notriton ;;
+  # issue 3/4: the recompute's next-value bootstraps at Brax's ant size (~2 min)
+  rc:*) timeout ${T:-300} python -m benchmarks.recompute_cost --num-envs 4096 | tail -1 > $OUT/recompute_cost.json ;;
   seeds:*) timeout 560 python -m benchmarks.throughput --sweep seeds --algos o2v --no-brax --seeds 1 16 --seed-envs 64 --out-dir $OUT/seeds64 ;;
   *) echo "unknown step $STEP"; exit 2 ;;
 esac
