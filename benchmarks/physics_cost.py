@@ -90,6 +90,9 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
+    from o2v_jax.xla_setup import serialise_cpu_lapack_for
+
+    serialise_cpu_lapack_for(args.envs)
     import jax
 
     device = jax.devices()[0].device_kind

@@ -136,6 +136,9 @@ def main(argv=None) -> int:
     p.add_argument("--update-carry", choices=UPDATE_CARRIES, default="flat",
                    help="what the minibatch loop carries (TrainConfig.update_carry)")
     args = p.parse_args(argv)
+    from o2v_jax.xla_setup import serialise_cpu_lapack_for
+
+    serialise_cpu_lapack_for([args.env])
     from o2v_jax.envs import ENV_NAMES
 
     bad = [a for a in args.algos if a not in ALGOS]

@@ -310,6 +310,9 @@ def main(argv=None) -> int:
     p.add_argument("--plot", action="store_true", help="also draw the PNG (needs matplotlib)")
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
+    from o2v_jax.xla_setup import serialise_cpu_lapack_for
+
+    serialise_cpu_lapack_for([args.env])
     from o2v_jax.envs import ENV_NAMES
 
     counts = [*(args.options or ()), *(args.envs or ()), *(args.seeds or ())]

@@ -669,7 +669,9 @@ def main(argv=None) -> int:
         args.algos = list(ALGOS) if args.todo else PROTOCOL["algos_first"]
     from o2v_jax.agents import AGENT_NAMES
     from o2v_jax.envs import ENV_NAMES
+    from o2v_jax.xla_setup import serialise_cpu_lapack_for
 
+    serialise_cpu_lapack_for(args.tasks)  # the tasks share one process, hence one XLA setting
     bad = [t for t in args.tasks if t not in ENV_NAMES] + [a for a in args.algos if a not in AGENT_NAMES]
     if bad:
         print(f"error: unknown task/algo {bad}; tasks: {', '.join(ENV_NAMES)}; algos: {', '.join(AGENT_NAMES)}",

@@ -292,6 +292,9 @@ def main(argv=None) -> int:
     p.add_argument("--stochastic", action="store_true", help="sample options and actions (default: greedy)")
     p.add_argument("--no-video", action="store_true")
     args = p.parse_args(argv)
+    from o2v_jax.xla_setup import run_envs, serialise_cpu_lapack_for
+
+    serialise_cpu_lapack_for(run_envs(args.run_dirs))
     from o2v_jax.config import ConfigError
 
     try:

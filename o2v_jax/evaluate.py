@@ -217,6 +217,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the evaluation episodes")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
     args = p.parse_args(argv)
+    from o2v_jax.xla_setup import run_envs, serialise_cpu_lapack_for
+
+    serialise_cpu_lapack_for(run_envs([args.run_dir]))
     from o2v_jax.config import ConfigError
 
     if args.decompose and (args.deterministic or args.options):

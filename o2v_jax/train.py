@@ -222,6 +222,9 @@ def resume_config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from o2v_jax.xla_setup import run_envs, serialise_cpu_lapack_for
+
+    serialise_cpu_lapack_for(run_envs([args.resume]) if args.resume else [args.env or "ant", args.transfer_env or ""])
     import jax
 
     cache = compile_cache_dir(args.compile_cache)

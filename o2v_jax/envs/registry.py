@@ -17,6 +17,7 @@ warnings.filterwarnings("ignore", message="Brax System, piplines and environment
 from o2v_jax.envs import dmc
 from o2v_jax.envs.swimmer import MjxSwimmer
 from o2v_jax.envs.toy import PointGoals, VERTICAL_GOALS
+from o2v_jax.xla_setup import serialise_cpu_lapack_for
 
 # Brax names of the paper's ten MuJoCo tasks, all on the MJX backend.
 BRAX_MJX = (
@@ -51,6 +52,7 @@ def make_env(name: str, **kwargs) -> Env:
     """The unwrapped single-instance environment called `name`."""
     if name not in _FACTORIES:
         raise KeyError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")
+    serialise_cpu_lapack_for([name])  # too late once JAX has started: the entry points call it first
     return _FACTORIES[name](**kwargs)
 
 
