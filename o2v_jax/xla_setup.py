@@ -2,14 +2,15 @@
 
 jaxlib 0.10's batched CPU LAPACK kernels (Cholesky here) fan a large batch out over XLA's intra-op
 thread pool from inside a worker of that pool and block until it is done. Two such kernels running
-at once can hold every worker and wait on each other for ever. MJX's Newton solver on
-humanoidstandup (nv 23, two Cholesky factorisations per step) hung that way on 2 cores in its first
-chunk, for good. XLA's concurrency-optimised scheduler is what lets the two run at once; with it off
-they run one after another and nothing hangs. It is off only where needed: on the same 2 cores our
-CPU O2V on ant ran ~19% slower with the scheduler off and our PPO ~4% (benchmarks.throughput --cpu-sizes, two runs
-each way: 4,236 / 4,561 vs 5,645 / 5,270 and 5,823 / 5,350 vs 6,123 / 5,558 steps/s), and ant and
-humanoid (one factorisation per step) ran with it on. jaxlib 0.11 runs these kernels inline, and a
-GPU's programs do not read the flag.
+at once can hold every worker and wait on each other for ever. On 2 cores, MJX's Newton solver hung
+that way for good: humanoidstandup (nv 23) at 2 seeds x 64 envs in its first chunk, halfcheetah
+(nv 9) at 5 x 256 (not at 10 x 64). Both factorise twice per step; ant and humanoid, which factorise
+once, ran at those sizes. XLA's concurrency-optimised scheduler is what lets two run at once; with
+it off they run one after another and nothing hung. It costs speed, so it stays on for the envs seen
+to be safe: on the same 2 cores our CPU O2V on ant ran ~19% slower with the scheduler off and our PPO
+~4% (benchmarks.throughput --cpu-sizes, two runs each way: 4,236 / 4,561 vs 5,645 / 5,270 and
+5,823 / 5,350 vs 6,123 / 5,558 steps/s). jaxlib 0.11 runs these kernels inline, so it needs nothing,
+and a GPU's programs do not read the flag.
 """
 
 import os
@@ -19,8 +20,9 @@ from importlib import metadata
 from typing import Iterable
 
 SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
-# Envs seen to hang on a CPU with the scheduler on (see above).
-LAPACK_DEADLOCK_ENVS = frozenset({"humanoidstandup"})
+# Envs that keep the scheduler: one Cholesky factorisation per step (tests/test_cpu_lapack.py checks it on
+# their lowered steps) or none. Every other env turns it off: a hang loses the run, the flag some speed.
+SCHEDULER_SAFE_ENVS = frozenset({"ant", "humanoid", "point_goals", "point_goals_vertical"})
 
 
 def jaxlib_fans_out_lapack_batches() -> bool:
@@ -32,7 +34,7 @@ def jaxlib_fans_out_lapack_batches() -> bool:
 
 
 def needs_serial_lapack(env_names: Iterable[str]) -> bool:
-    return any(name in LAPACK_DEADLOCK_ENVS for name in env_names) and jaxlib_fans_out_lapack_batches()
+    return any(name and name not in SCHEDULER_SAFE_ENVS for name in env_names) and jaxlib_fans_out_lapack_batches()
 
 
 def _jax_started() -> bool:
@@ -54,8 +56,8 @@ def serialise_cpu_lapack_for(env_names: Iterable[str]) -> bool:
         import jax
 
         if jax.default_backend() == "cpu":
-            hung = sorted(set(env_names) & LAPACK_DEADLOCK_ENVS)
-            warnings.warn(f"{', '.join(hung)} can hang for good on a CPU with jaxlib < 0.11 (its LAPACK kernels "
+            risky = sorted({name for name in env_names if name and name not in SCHEDULER_SAFE_ENVS})
+            warnings.warn(f"{', '.join(risky)} can hang for good on a CPU with jaxlib < 0.11 (its LAPACK kernels "
                           f"wait on their own thread pool) and JAX started before o2v_jax could prevent it: set "
                           f"XLA_FLAGS={SCHEDULER_FLAG}=false before JAX starts", stacklevel=3)
         return False

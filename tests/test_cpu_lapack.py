@@ -1,5 +1,6 @@
-"""jaxlib 0.10's batched CPU LAPACK kernels wait on their own thread pool: two at once hung humanoidstandup on
-2 cores for good. o2v_jax.xla_setup turns off the XLA scheduling that lets them run at once, for that env only."""
+"""jaxlib 0.10's batched CPU LAPACK kernels wait on their own thread pool: two at once hung humanoidstandup and
+halfcheetah on 2 cores for good. o2v_jax.xla_setup turns off the XLA scheduling that lets them run at once, for
+every env but those that factorise once per step."""
 
 import os
 import subprocess
@@ -47,12 +48,27 @@ def before_jax(monkeypatch):
 
 
 def test_flag_only_for_the_envs_that_hang(before_jax):
-    assert not xla_setup.serialise_cpu_lapack_for(["ant", "humanoid", "point_goals"])
+    assert not xla_setup.serialise_cpu_lapack_for(["ant", "humanoid", "point_goals", ""])
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=false"
     assert xla_setup.serialise_cpu_lapack_for(["ant", "humanoidstandup"])
     assert os.environ["XLA_FLAGS"] == f"--xla_cpu_use_fusion_emitters=false {OFF}"
     assert xla_setup.serialise_cpu_lapack_for(["humanoidstandup"])  # once
     assert os.environ["XLA_FLAGS"].split().count(OFF) == 1
+
+
+@pytest.mark.parametrize("name, factorisations", [("ant", 1), ("humanoid", 1), ("humanoidstandup", 2)])
+def test_safe_envs_factorise_once_per_step(name, factorisations):
+    import jax
+    import jax.numpy as jnp
+
+    from o2v_jax.envs import make_env
+
+    assert (name in xla_setup.SCHEDULER_SAFE_ENVS) == (factorisations == 1)
+    env = make_env(name)
+    states = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), 4))
+    actions = jax.ShapeDtypeStruct((4, env.action_size), jnp.float32)
+    lowered = jax.jit(jax.vmap(env.step)).lower(states, actions).as_text()
+    assert lowered.count("lapack_spotrf") == factorisations
 
 
 def test_users_flag_wins_and_new_jaxlib_needs_none(before_jax, monkeypatch):
