@@ -4,13 +4,13 @@ jaxlib 0.10's batched CPU LAPACK kernels (Cholesky here) fan a large batch out o
 thread pool from inside a worker of that pool and block until it is done. Two such kernels running
 at once can hold every worker and wait on each other for ever. On 2 cores, MJX's Newton solver hung
 that way for good: humanoidstandup (nv 23) at 2 seeds x 64 envs in its first chunk, halfcheetah
-(nv 9) at 5 x 256 (not at 10 x 64). Both factorise twice per step; ant and humanoid, which factorise
-once, ran at those sizes. XLA's concurrency-optimised scheduler is what lets two run at once; with
-it off they run one after another and nothing hung. It costs speed, so it stays on for the envs seen
-to be safe: on the same 2 cores our CPU O2V on ant ran ~19% slower with the scheduler off and our PPO
-~4% (benchmarks.throughput --cpu-sizes, two runs each way: 4,236 / 4,561 vs 5,645 / 5,270 and
-5,823 / 5,350 vs 6,123 / 5,558 steps/s). jaxlib 0.11 runs these kernels inline, so it needs nothing,
-and a GPU's programs do not read the flag.
+(nv 9) at 5 x 256 (not at 10 x 64). Both factorise twice per step; ant and humanoid factorise once,
+and ran: ant at 5 x 256, humanoid at 10 x 64. XLA's concurrency-optimised scheduler is what lets two
+run at once; with it off they run one after another and nothing hung. It costs speed, so it stays on
+for the envs seen to be safe: on the same 2 cores our CPU O2V on ant ran ~19% slower with the
+scheduler off and our PPO ~4% (benchmarks.throughput --cpu-sizes, two runs each way: 4,236 / 4,561
+vs 5,645 / 5,270 and 5,823 / 5,350 vs 6,123 / 5,558 steps/s). jaxlib 0.11 runs these kernels inline,
+so it needs nothing, and a GPU's programs do not read the flag.
 """
 
 import os
