@@ -16,7 +16,7 @@ OFF = f"{SCHEDULER_FLAG}=false"
 
 # Four independent batched Cholesky factorisations of humanoidstandup's size (nv 23) in one program. On this
 # machine's 2 cores (jaxlib 0.10.2), with the scheduler on, such programs (n 14 to 27, batch 640 or 2560, 2 to 8
-# factorisations, 30 calls) hung in all 12 tries; with the flag all 8 tries finished.
+# factorisations, 30 calls) hung in all 12 tries; with the flag all 6 tries finished.
 CONCURRENT_CHOLESKY = """
 from o2v_jax.xla_setup import serialise_cpu_lapack_for
 assert serialise_cpu_lapack_for(["humanoidstandup"])
