@@ -322,6 +322,9 @@ def build_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     args = build_args(argv)
+    from o2v_jax.xla_setup import serialise_cpu_lapack_for
+
+    serialise_cpu_lapack_for([args.env])
     if args.seeds < 1 or args.first_seed < 0:
         print("error: --seeds must be >= 1 and --first-seed >= 0", file=sys.stderr)
         return 2

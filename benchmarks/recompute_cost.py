@@ -69,6 +69,9 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=6, help="iterations per timed chunk")
     p.add_argument("--reps", type=int, default=4, help="timed chunks of each program")
     args = p.parse_args(argv)
+    from o2v_jax.xla_setup import serialise_cpu_lapack_for
+
+    serialise_cpu_lapack_for([args.env])
     if min(args.num_envs, args.iterations, args.reps) < 1:
         print("error: --num-envs, --iterations and --reps must be positive", file=sys.stderr)
         return 2

@@ -224,7 +224,15 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from o2v_jax.xla_setup import run_envs, serialise_cpu_lapack_for
 
-    serialise_cpu_lapack_for(run_envs([args.resume]) if args.resume else [args.env or "ant", args.transfer_env or ""])
+    if args.resume:
+        envs = run_envs([args.resume])
+    elif args.transfer:
+        from o2v_jax.envs.dmc import TRANSFER_PAIRS
+
+        envs = list(TRANSFER_PAIRS.get(args.transfer, ()))  # an unknown pair is reported below
+    else:
+        envs = [args.env or "ant", args.transfer_env or ""]
+    serialise_cpu_lapack_for(envs)
     import jax
 
     cache = compile_cache_dir(args.compile_cache)

@@ -105,6 +105,8 @@ def test_train_cli_sets_it_before_jax_starts():
             "print(rc, os.environ.get('XLA_FLAGS', ''))")
     assert _run(show.format(env="humanoidstandup"), 120, "").stdout.split() == ["2", OFF]
     assert _run(show.format(env="ant"), 120, "").stdout.split() == ["2"]
+    transfer = show.replace("'--env', '{env}'", "'--transfer', 'cheetah'")
+    assert _run(transfer, 120, "").stdout.split() == ["2", OFF]  # DM Control tasks are not on the safe list
 
 
 def test_concurrent_batched_choleskys_finish_with_the_flag():
