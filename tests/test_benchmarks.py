@@ -289,3 +289,37 @@ def test_recompute_cost_compares_both_bootstrap_paths_and_restores_the_shortcut(
     assert "must be positive" in capsys.readouterr().err
     assert recompute_cost.main(["--env", "no_such_env"]) == 2
     assert "unknown env" in capsys.readouterr().err
+
+
+def test_physics_digest_matches_a_plain_loop_and_flags_a_changed_rollout(tmp_path, capsys):
+    from benchmarks import physics_digest
+    from o2v_jax.envs.registry import make_env
+
+    row = physics_digest.digest("point_goals", 12)
+    env = make_env("point_goals")
+    state, total = env.reset(jax.random.PRNGKey(0)), 0.0
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (12, env.action_size), minval=-1.0, maxval=1.0)
+    for action in actions:  # the same rollout, one eager step at a time
+        state = env.step(state, action)
+        total += float(state.reward)
+    np.testing.assert_allclose(row["sum_reward"], total, rtol=1e-5)
+    assert row["finite"] and row["versions"]["jax"] == jax.__version__
+
+    same = tmp_path / "same.jsonl"
+    same.write_text(json.dumps(row) + "\n")
+    assert physics_digest.main(["--envs", "point_goals", "--steps", "12", "--expect", str(same)]) == 0
+    moved = tmp_path / "moved.jsonl"
+    moved.write_text(json.dumps(dict(row, obs_sha1="0" * 40)) + "\n")
+    assert physics_digest.main(["--envs", "point_goals", "--steps", "12", "--expect", str(moved)]) == 1
+    assert "point_goals: sum_reward" in capsys.readouterr().err
+    assert physics_digest.differences([row], [dict(row, steps=13)]) == ["point_goals: no expected row at 12 steps"]
+
+
+def test_physics_digest_rejects_bad_input_before_any_compile(capsys):
+    from benchmarks import physics_digest
+
+    for argv in (["--envs", "antt"], ["--steps", "0"], ["--expect", "/nonexistent/digest.jsonl"]):
+        with pytest.raises(SystemExit):
+            physics_digest.main(argv)
+    err = capsys.readouterr().err
+    assert "unknown env(s) antt" in err and "--steps must be >= 1" in err and "/nonexistent/digest.jsonl" in err
