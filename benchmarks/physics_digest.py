@@ -17,14 +17,6 @@ import argparse
 import hashlib
 import json
 import sys
-from importlib import metadata
-
-
-def _version(package: str) -> str | None:
-    try:
-        return metadata.version(package)
-    except metadata.PackageNotFoundError:
-        return None
 
 
 def digest(env_name: str, steps: int) -> dict:
@@ -34,6 +26,7 @@ def digest(env_name: str, steps: int) -> dict:
     import numpy as np
 
     from o2v_jax.envs.registry import make_env
+    from o2v_jax.provenance import versions
 
     env = make_env(env_name)
     actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, env.action_size), minval=-1.0, maxval=1.0)
@@ -54,7 +47,7 @@ def digest(env_name: str, steps: int) -> dict:
         "sum_reward": float(total),
         "obs_sha1": hashlib.sha1(obs.tobytes()).hexdigest(),
         "finite": bool(np.all(np.isfinite(obs))),
-        "versions": {p: _version(p) for p in ("mujoco", "mujoco-mjx", "brax", "jax", "jaxlib", "playground")},
+        "versions": versions(("mujoco", "mujoco-mjx", "brax", "jax", "jaxlib", "playground")),
     }
 
 
