@@ -47,7 +47,7 @@ def digest(env_name: str, steps: int) -> dict:
         "sum_reward": float(total),
         "obs_sha1": hashlib.sha1(obs.tobytes()).hexdigest(),
         "finite": bool(np.all(np.isfinite(obs))),
-        "versions": versions(("mujoco", "mujoco-mjx", "brax", "jax", "jaxlib", "playground")),
+        "versions": versions(),
     }
 
 

@@ -19,7 +19,6 @@ case "$STEP:$DEV" in
   auto:*|orth:*) m1m orth --tasks halfcheetah --algos o2v ;;
   orth2:*) m1m orth2 --tasks humanoidstandup --algos o2v ;;
   hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppo} ;;   # then hsu dac, hsu ppoc, hsu ahp
-  hum:*) m1m hum --tasks humanoid --algos ${2:-o2v} ;;          # all five humanoid rows are CPU rows (sessions 37, 39): a GPU rerun only
   # issue 6's Brax-scale rows (one record per device, so H100 only: Brax PPO's ant figures are H100's);
   # seeded from the committed record, whose runs at the same steps are skipped: copy $OUT's file back
   bs:*H100*)
