@@ -1,5 +1,5 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else orth.
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else orth2.
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
 # Each step fits one 600 s call with its setup; a 1M-step pair of 10 seeds x 256 envs took 190-360 s
 # on one H100/H200 (halfcheetah O2V 241 s, humanoidstandup O2V 357 s), so a humanoid step is one
@@ -15,9 +15,8 @@ case "$STEP:$DEV" in
   auto:*H100*|parity:*)
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds ${SEEDS:-3} --only ours --out $OUT/brax_parity.json ;;
-  # the two GPU O2V rows predate the orthogonal init: orth reruns halfcheetah's, orth2 humanoidstandup's
-  auto:*|orth:*) m1m orth --tasks halfcheetah --algos o2v ;;
-  orth2:*) m1m orth2 --tasks humanoidstandup --algos o2v ;;
+  # humanoidstandup's O2V row (GPU) predates the orthogonal init; halfcheetah's orthogonal row ran on the CPU (session 40)
+  auto:*|orth2:*) m1m orth2 --tasks humanoidstandup --algos o2v ;;
   hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppo} ;;   # then hsu dac, hsu ppoc, hsu ahp
   # issue 6's Brax-scale rows (one record per device, so H100 only: Brax PPO's ant figures are H100's);
   # seeded from the committed record, whose runs at the same steps are skipped: copy $OUT's file back
