@@ -218,6 +218,10 @@ def test_a_second_stop_signal_stops_a_long_chunk_at_once_and_keeps_the_last_chec
     first_chunk_s = 163_840 / json.loads(metrics.read_text().splitlines()[0])["sps"]
     while time.time() < deadline and checkpoint.available_steps(out) != [163_840]:
         time.sleep(0.1)
+    # The loop checks for a stop right after writing that checkpoint: a signal sent the moment it
+    # appears can end the run there, gracefully, with the second signal landing in the teardown
+    # (CI saw exit -2 so). Waiting a fifth of a chunk puts the first signal in the second chunk.
+    time.sleep(0.2 * first_chunk_s)
     proc.send_signal(stop)
     time.sleep(0.5)
     t_second = time.time()
