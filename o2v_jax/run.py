@@ -149,17 +149,22 @@ class _StopFlag:
     either raises StopAtOnce, the chunk in flight unsaved (`sharding.wait_ready` lets it arrive
     mid-chunk). A scheduler's repeated SIGTERM before its SIGKILL then ends the run cleanly."""
 
+    finishing = False  # the loop is over, however it ended: only files are left to close
+
     def __init__(self):
         self.signum = None
 
     def handler(self, signum, frame):
-        if self.signum is not None:
+        if self.signum is not None and not self.finishing:
             raise StopAtOnce(signum)
-        self.signum = signum
+        self.signum = self.signum or signum
 
 
 @contextlib.contextmanager
-def _catch_stop_signals():
+def _catch_stop_signals(teardown=lambda: None):
+    """Stop signals raise nothing while the loop runs (see _StopFlag); once it is over, however
+    it ended, `teardown` runs with them still caught, so a repeated signal waits for the files to
+    close (well under a second) instead of cutting the close with a KeyboardInterrupt."""
     flag = _StopFlag()
     # signal.signal works only in the main thread (a notebook's worker thread keeps Python's handlers).
     if threading.current_thread() is threading.main_thread():
@@ -169,8 +174,12 @@ def _catch_stop_signals():
     try:
         yield flag
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        flag.finishing = True
+        try:
+            teardown()
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
 
 
 def check_finite(metrics: dict, step: int) -> None:
@@ -359,8 +368,15 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
     t_train = time.perf_counter()
     first_chunk = host["chunk"]
     last_record = task1_record = None
+
+    def close_outputs():
+        if bar is not None:
+            bar.close()
+        loggers.close()
+        manager.close()
+
     try:
-        with _catch_stop_signals() as stop:
+        with _catch_stop_signals(close_outputs) as stop:
             for c in range(first_chunk, config.num_chunks):
                 if c == switch_chunk and not on_second_task:
                     t_switch = time.perf_counter()
@@ -401,11 +417,6 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
         saved = checkpoint.available_steps(out)
         where = f"last good checkpoint: step {saved[-1]:,} in {out}" if saved else "no checkpoint was written"
         raise NonFiniteError(f"{err}; {where}") from None
-    finally:
-        if bar is not None:
-            bar.close()
-        loggers.close()
-        manager.close()
     train_time = time.perf_counter() - t_train
     chunks_run = config.num_chunks - first_chunk
     policy = sharding.to_host({"params": state.params, "obs_stats": state.obs_stats})

@@ -283,5 +283,22 @@ def main(argv=None) -> int:
     return 0
 
 
+def exit_at_once_on_stop_signals(code: int) -> None:
+    """From here on a SIGINT/SIGTERM ends the process with `code` at once. For the command's own
+    process only, once `main` has returned: Python's teardown (XLA's and orbax's threads) can take
+    seconds, and a signal there would end a finished or cleanly stopped run with a traceback and
+    the wrong exit status; what the run wrote is complete by then."""
+
+    def exit_now(signum, frame):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, exit_now)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_code = main()
+    exit_at_once_on_stop_signals(exit_code)
+    sys.exit(exit_code)

@@ -233,3 +233,48 @@ def test_a_second_stop_signal_stops_a_long_chunk_at_once_and_keeps_the_last_chec
     assert stopped_after_s < 0.5 * first_chunk_s, (stopped_after_s, first_chunk_s)
     assert checkpoint.available_steps(out) == [163_840]  # the first chunk's, intact
     assert metrics.read_text().count("\n") == 1
+
+
+def test_a_repeated_stop_signal_stops_the_loop_at_once_but_waits_for_the_files_to_close():
+    """In the loop a second signal raises StopAtOnce; once the loop is over (its checkpoint
+    written) the close of the loggers and checkpoint manager runs with the signals still caught,
+    so a signal then cuts nothing (CI once saw one land there, after the handlers were restored)."""
+    import threading
+
+    from o2v_jax import run
+
+    assert threading.current_thread() is threading.main_thread()  # else no handler is installed
+    before = signal.getsignal(signal.SIGINT)
+    seen = {}
+
+    def teardown():
+        try:
+            os.kill(os.getpid(), signal.SIGINT)  # a third signal, while the files close
+            seen["closed"] = True
+        except KeyboardInterrupt:
+            seen["cut"] = True
+
+    with pytest.raises(run.StopAtOnce):
+        with run._catch_stop_signals(teardown) as stop:
+            os.kill(os.getpid(), signal.SIGINT)  # the first only asks the loop to stop
+            assert stop.signum == signal.SIGINT
+            os.kill(os.getpid(), signal.SIGINT)  # the second, mid-chunk: at once
+            seen["not stopped"] = True
+    assert seen == {"closed": True}, seen
+    assert signal.getsignal(signal.SIGINT) is before  # restored after the teardown
+
+
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
+def test_a_stop_signal_during_the_commands_teardown_exits_with_its_code_at_once(stop):
+    # Python's teardown after main has returned, where XLA's and orbax's threads are joined:
+    # stood in for by an atexit hook that signals the process and then blocks.
+    script = ("import atexit, os, signal, sys, time\n"
+              "from o2v_jax.train import exit_at_once_on_stop_signals\n"
+              f"atexit.register(lambda: (os.kill(os.getpid(), {int(stop)}), time.sleep(60)))\n"
+              "print('written', flush=True)\n"
+              "exit_at_once_on_stop_signals(7)\n"
+              "sys.exit(7)\n")
+    t0 = time.time()
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=CPU_ENV)
+    assert proc.returncode == 7, (proc.returncode, proc.stderr)
+    assert proc.stdout == "written\n" and "Traceback" not in proc.stderr and time.time() - t0 < 50
