@@ -162,9 +162,10 @@ class _StopFlag:
 
 @contextlib.contextmanager
 def _catch_stop_signals(teardown=lambda: None):
-    """Stop signals raise nothing while the loop runs (see _StopFlag); once it is over, however
-    it ended, `teardown` runs with them still caught, so a repeated signal waits for the files to
-    close (well under a second) instead of cutting the close with a KeyboardInterrupt."""
+    """While the loop runs, a first stop signal asks it to stop and a second stops it at once
+    (_StopFlag); once it is over, however it ended, `teardown` runs with the signals still caught,
+    so one then waits for the files to close (well under a second) instead of cutting the close
+    with a KeyboardInterrupt."""
     flag = _StopFlag()
     # signal.signal works only in the main thread (a notebook's worker thread keeps Python's handlers).
     if threading.current_thread() is threading.main_thread():
