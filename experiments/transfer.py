@@ -241,4 +241,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from o2v_jax.train import run_command
+
+    run_command(main, "; the same command resumes it (pairs before it are saved)")

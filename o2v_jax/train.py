@@ -10,6 +10,7 @@ import signal
 import sys
 import time
 from dataclasses import replace
+from typing import Callable, NoReturn
 
 from o2v_jax.config import ACTIVATIONS, ADVANTAGES, KERNEL_INITS, O2V_INITS, UPDATE_MODES, ConfigError, TrainConfig, validate
 
@@ -283,22 +284,32 @@ def main(argv=None) -> int:
     return 0
 
 
-def exit_at_once_on_stop_signals(code: int) -> None:
-    """From here on a SIGINT/SIGTERM ends the process with `code` at once. For the command's own
-    process only, once `main` has returned: Python's teardown (XLA's and orbax's threads) can take
-    seconds, and a signal there would end a finished or cleanly stopped run with a traceback and
-    the wrong exit status; what the run wrote is complete by then."""
+def run_command(main: Callable[[], int], resume_hint: str = "") -> NoReturn:
+    """End a command's own process with `main`'s exit code. A second stop signal that `main`
+    lets through (StopAtOnce) exits at once with 128 + signal, since a normal exit would wait for
+    the chunk still running in XLA (minutes on a CPU); and a signal during Python's teardown,
+    which joins XLA's and orbax's threads and can take seconds, exits at once with main's code
+    rather than a traceback and -2/-15: what the run wrote is complete by then."""
+    from o2v_jax.run import StopAtOnce
 
-    def exit_now(signum, frame):
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
+    try:
+        code = main()
+    except StopAtOnce as err:
+        print(f"stopped at once by a second {signal.Signals(err.signum).name}; the chunk in flight is not "
+              f"saved, the earlier checkpoints are kept{resume_hint}", file=sys.stderr)
+        code = 128 + err.signum
+        _exit_now(code)
 
     for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, exit_now)
+        signal.signal(s, lambda signum, frame: _exit_now(code))
+    sys.exit(code)
+
+
+def _exit_now(code: int) -> NoReturn:
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 if __name__ == "__main__":
-    exit_code = main()
-    exit_at_once_on_stop_signals(exit_code)
-    sys.exit(exit_code)
+    run_command(main)

@@ -264,17 +264,35 @@ def test_a_repeated_stop_signal_stops_the_loop_at_once_but_waits_for_the_files_t
     assert signal.getsignal(signal.SIGINT) is before  # restored after the teardown
 
 
+def run_command_in_a_process(body: str, timeout=120):
+    """`o2v_jax.train.run_command(main)` as a command's process runs it; `body` defines main."""
+    script = "import atexit, os, signal, sys, threading, time\nfrom o2v_jax.train import run_command\n" + body
+    t0 = time.time()
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=timeout, env=CPU_ENV)
+    return proc, time.time() - t0
+
+
 @pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
-def test_a_stop_signal_during_the_commands_teardown_exits_with_its_code_at_once(stop):
+def test_a_stop_signal_during_the_commands_teardown_exits_with_mains_code_at_once(stop):
     # Python's teardown after main has returned, where XLA's and orbax's threads are joined:
     # stood in for by an atexit hook that signals the process and then blocks.
-    script = ("import atexit, os, signal, sys, time\n"
-              "from o2v_jax.train import exit_at_once_on_stop_signals\n"
-              f"atexit.register(lambda: (os.kill(os.getpid(), {int(stop)}), time.sleep(60)))\n"
-              "print('written', flush=True)\n"
-              "exit_at_once_on_stop_signals(7)\n"
-              "sys.exit(7)\n")
-    t0 = time.time()
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=CPU_ENV)
+    proc, took_s = run_command_in_a_process(
+        f"atexit.register(lambda: (os.kill(os.getpid(), {int(stop)}), time.sleep(60)))\n"
+        "def main():\n    print('written', flush=True)\n    return 7\n"
+        "run_command(main)\n")
     assert proc.returncode == 7, (proc.returncode, proc.stderr)
-    assert proc.stdout == "written\n" and "Traceback" not in proc.stderr and time.time() - t0 < 50
+    assert proc.stdout == "written\n" and "Traceback" not in proc.stderr and took_s < 50
+
+
+def test_a_second_stop_signal_that_main_lets_through_exits_at_once_with_128_plus_signal():
+    # An experiment script's main lets StopAtOnce through; a normal exit would then wait for the
+    # chunk still running in XLA, stood in for by a thread that runs for a minute.
+    proc, took_s = run_command_in_a_process(
+        "from o2v_jax.run import StopAtOnce\n"
+        "def main():\n    threading.Thread(target=time.sleep, args=(60,)).start()\n"
+        "    raise StopAtOnce(signal.SIGTERM)\n"
+        "run_command(main, '; the same command resumes it')\n")
+    assert proc.returncode == 128 + signal.SIGTERM, (proc.returncode, proc.stderr)
+    assert proc.stderr.strip() == ("stopped at once by a second SIGTERM; the chunk in flight is not saved, "
+                                   "the earlier checkpoints are kept; the same command resumes it"), proc.stderr
+    assert took_s < 50
