@@ -205,11 +205,11 @@ def test_tensorboard_events_are_written_beside_metrics(finished_run):
     assert {"episode_return", "loss", "option_entropy"} <= tags
 
 
-@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["sigint", "sigterm"])
-def test_a_second_stop_signal_stops_a_long_chunk_at_once_and_keeps_the_last_checkpoint(tmp_path, stop):
-    """Two chunks of 164k steps (~6 s each on 2 cores); the second Ctrl-C (or a scheduler's
-    second SIGTERM) arrives early in the second chunk and must end the process long before that
-    chunk could finish."""
+def test_a_second_stop_signal_stops_a_long_chunk_at_once_and_keeps_the_last_checkpoint(tmp_path):
+    """Two chunks of 164k steps (~6 s each on 2 cores); a Ctrl-C, then a SIGTERM (a second of
+    either stops at once: one real process checks both handlers) early in the second chunk must
+    end the process long before that chunk could finish. The in-process test below checks two
+    of the same signal."""
     out = tmp_path / "run"
     args = ["--env", "point_goals", "--total-steps", "327680", "--num-envs", "64", "--unroll-length", "16",
             "--num-minibatches", "2", "--num-epochs", "1", "--iterations-per-chunk", "160", "--no-progress",
@@ -222,9 +222,10 @@ def test_a_second_stop_signal_stops_a_long_chunk_at_once_and_keeps_the_last_chec
     # appears can end the run there, gracefully, with the second signal landing in the teardown
     # (CI saw exit -2 so). Waiting a fifth of a chunk puts the first signal in the second chunk.
     time.sleep(0.2 * first_chunk_s)
-    proc.send_signal(stop)
+    proc.send_signal(signal.SIGINT)
     time.sleep(0.5)
     t_second = time.time()
+    stop = signal.SIGTERM
     proc.send_signal(stop)
     _, stderr = proc.communicate(timeout=120)
     stopped_after_s = time.time() - t_second
