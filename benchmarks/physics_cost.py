@@ -96,13 +96,17 @@ def main(argv=None) -> int:
     import jax
 
     device = jax.devices()[0].device_kind
-    rows = []
+    from o2v_jax import provenance
+
     path = Path(args.out_dir) / f"physics-{re.sub(r'[^A-Za-z0-9]+', '-', device).strip('-').lower()}.json"
+    # a device's file keeps its other tasks' rows: a run of one task replaces only that task's row
+    rows = json.loads(path.read_text()) if path.exists() else []
     for name in args.envs:
         row = dict(measure(name, args.num_envs, args.steps, args.repeats), num_envs=args.num_envs, steps=args.steps,
-                   device=device, jax_version=jax.__version__)
+                   device=device, jax_version=jax.__version__, versions=provenance.versions())
         print(json.dumps(row), flush=True)
-        rows.append(row)
+        same = lambda r: (r["env"], r["num_envs"], r["steps"]) == (name, args.num_envs, args.steps)
+        rows = [r for r in rows if not same(r)] + [row]
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(rows, indent=1))
     return 0

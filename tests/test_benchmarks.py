@@ -323,3 +323,20 @@ def test_physics_digest_rejects_bad_input_before_any_compile(capsys):
             physics_digest.main(argv)
     err = capsys.readouterr().err
     assert "unknown env(s) antt" in err and "--steps must be >= 1" in err and "/nonexistent/digest.jsonl" in err
+
+
+def test_physics_cost_replaces_only_the_measured_tasks_row(tmp_path, monkeypatch):
+    from benchmarks import physics_cost
+
+    path = tmp_path / f"physics-{jax.devices()[0].device_kind.lower()}.json"
+    old = [{"env": "ant", "num_envs": 64, "steps": 100, "default_ms_per_step": 10.8},
+           {"env": "hopper", "num_envs": 64, "steps": 100, "default_ms_per_step": 12.8},
+           {"env": "hopper", "num_envs": 4096, "steps": 200, "default_ms_per_step": 14.6}]
+    path.write_text(json.dumps(old))
+    monkeypatch.setattr(physics_cost, "measure", lambda name, *a: {"env": name, "default_ms_per_step": 1.0})
+    assert physics_cost.main(["--envs", "hopper", "humanoid", "--num-envs", "64", "--steps", "100",
+                              "--out-dir", str(tmp_path)]) == 0
+    rows = json.loads(path.read_text())
+    assert [(r["env"], r["num_envs"], r["default_ms_per_step"]) for r in rows] == [
+        ("ant", 64, 10.8), ("hopper", 4096, 14.6), ("hopper", 64, 1.0), ("humanoid", 64, 1.0)]
+    assert rows[-1]["versions"]["jax"] == jax.__version__
