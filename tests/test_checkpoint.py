@@ -239,7 +239,7 @@ def test_a_second_stop_signal_stops_a_long_chunk_at_once_and_keeps_the_last_chec
 def test_a_repeated_stop_signal_stops_the_loop_at_once_but_waits_for_the_files_to_close():
     """In the loop a second signal raises StopAtOnce; once the loop is over (its checkpoint
     written) the close of the loggers and checkpoint manager runs with the signals still caught,
-    so a signal then cuts nothing (CI once saw one land there, after the handlers were restored)."""
+    so a signal then cuts nothing (it used to meet Python's own handlers there: a KeyboardInterrupt)."""
     import threading
 
     from o2v_jax import run
