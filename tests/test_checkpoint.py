@@ -246,20 +246,24 @@ def test_a_repeated_stop_signal_stops_the_loop_at_once_but_waits_for_the_files_t
 
     assert threading.current_thread() is threading.main_thread()  # else no handler is installed
     before = signal.getsignal(signal.SIGINT)
+    # raise_signal, not os.kill: the process has XLA's threads, and a signal sent to the process
+    # may reach one of them and be handled by the main thread only some bytecodes later (with
+    # os.kill a CI run logged a KeyboardInterrupt from Python's own handler in XLA's gc callback,
+    # after this test); raise_signal runs the handler before it returns.
     seen = {}
 
     def teardown():
         try:
-            os.kill(os.getpid(), signal.SIGINT)  # a third signal, while the files close
+            signal.raise_signal(signal.SIGINT)  # a third signal, while the files close
             seen["closed"] = True
         except KeyboardInterrupt:
             seen["cut"] = True
 
     with pytest.raises(run.StopAtOnce):
         with run._catch_stop_signals(teardown) as stop:
-            os.kill(os.getpid(), signal.SIGINT)  # the first only asks the loop to stop
+            signal.raise_signal(signal.SIGINT)  # the first only asks the loop to stop
             assert stop.signum == signal.SIGINT
-            os.kill(os.getpid(), signal.SIGINT)  # the second, mid-chunk: at once
+            signal.raise_signal(signal.SIGINT)  # the second, mid-chunk: at once
             seen["not stopped"] = True
     assert seen == {"closed": True}, seen
     assert signal.getsignal(signal.SIGINT) is before  # restored after the teardown
