@@ -273,14 +273,8 @@ def main(argv=None) -> int:
         print(str(err), file=sys.stderr)
         return err.exit_code
     except KeyboardInterrupt as err:  # the second Ctrl-C or SIGTERM (StopAtOnce), or a Ctrl-C outside the loop
-        signum = err.signum if isinstance(err, StopAtOnce) else signal.SIGINT
-        cause = f"a second {signal.Signals(signum).name}" if isinstance(err, StopAtOnce) else "SIGINT"
         resume = f"; resume with: python -m o2v_jax.train --resume {out}" if out else ""
-        print(f"stopped at once by {cause}; the chunk in flight is not saved, the earlier "
-              f"checkpoints are kept{resume}", file=sys.stderr)
-        sys.stderr.flush()
-        sys.stdout.flush()
-        os._exit(128 + signum)  # exiting normally would wait for the computation still running in XLA
+        _stopped_at_once(err.signum if isinstance(err, StopAtOnce) else None, resume)
     return 0
 
 
@@ -295,14 +289,21 @@ def run_command(main: Callable[[], int], resume_hint: str = "") -> NoReturn:
     try:
         code = main()
     except StopAtOnce as err:
-        print(f"stopped at once by a second {signal.Signals(err.signum).name}; the chunk in flight is not "
-              f"saved, the earlier checkpoints are kept{resume_hint}", file=sys.stderr)
-        code = 128 + err.signum
-        _exit_now(code)
+        _stopped_at_once(err.signum, resume_hint)
 
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda signum, frame: _exit_now(code))
     sys.exit(code)
+
+
+def _stopped_at_once(second_signum: int | None, resume_hint: str) -> NoReturn:
+    """A second stop signal (or a Ctrl-C outside the loop: None): say so and exit 128 + signal at
+    once, since exiting normally would wait for the computation still running in XLA."""
+    signum = signal.SIGINT if second_signum is None else second_signum
+    cause = "SIGINT" if second_signum is None else f"a second {signal.Signals(signum).name}"
+    print(f"stopped at once by {cause}; the chunk in flight is not saved, the earlier checkpoints are "
+          f"kept{resume_hint}", file=sys.stderr)
+    _exit_now(128 + signum)
 
 
 def _exit_now(code: int) -> NoReturn:
