@@ -247,9 +247,8 @@ def test_a_repeated_stop_signal_stops_the_loop_at_once_but_waits_for_the_files_t
     assert threading.current_thread() is threading.main_thread()  # else no handler is installed
     before = signal.getsignal(signal.SIGINT)
     # raise_signal, not os.kill: the process has XLA's threads, and a signal sent to the process
-    # may reach one of them and be handled by the main thread only some bytecodes later (with
-    # os.kill a CI run logged a KeyboardInterrupt from Python's own handler in XLA's gc callback,
-    # after this test); raise_signal runs the handler before it returns.
+    # may reach one of them and be handled by the main thread only some bytecodes later;
+    # raise_signal runs the handler before it returns.
     seen = {}
 
     def teardown():
