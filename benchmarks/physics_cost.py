@@ -14,12 +14,12 @@ task is anyway). Rows go to benchmarks/results/physics-<device>.json.
 
 import argparse
 import json
-import re
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
+
+from benchmarks.results_file import device_path, merge_rows
 
 CHEAP = {"iterations": 1, "ls_iterations": 4}  # Brax's settings for MJX ant and humanoid
 
@@ -98,15 +98,13 @@ def main(argv=None) -> int:
     device = jax.devices()[0].device_kind
     from o2v_jax import provenance
 
-    path = Path(args.out_dir) / f"physics-{re.sub(r'[^A-Za-z0-9]+', '-', device).strip('-').lower()}.json"
-    # a device's file keeps its other tasks' rows: a run of one task replaces only that task's row
-    rows = json.loads(path.read_text()) if path.exists() else []
+    path = device_path(args.out_dir, "physics", device)
+    key = lambda r: (r["env"], r["num_envs"], r["steps"])
     for name in args.envs:
         row = dict(measure(name, args.num_envs, args.steps, args.repeats), num_envs=args.num_envs, steps=args.steps,
                    device=device, jax_version=jax.__version__, versions=provenance.versions())
         print(json.dumps(row), flush=True)
-        same = lambda r: (r["env"], r["num_envs"], r["steps"]) == (name, args.num_envs, args.steps)
-        rows = [r for r in rows if not same(r)] + [row]
+        rows = merge_rows(path, [row], key)  # written after each task, so a cut run keeps what it measured
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(rows, indent=1))
     return 0

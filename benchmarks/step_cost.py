@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.results_file import device_path
+
 ALGOS = ("ppo", "o2v", "dac", "ppoc", "ahp")
 # Entry-computation instructions that launch nothing on their own.
 _FREE = {"parameter", "tuple", "get-tuple-element", "bitcast", "constant", "after-all", "partition-id",
@@ -155,8 +157,7 @@ def main(argv=None) -> int:
                          args.update_carry):
             print(json.dumps({k: v for k, v in r.items() if k != "entry_ops"}), flush=True)
             rows.append(r)
-    device = re.sub(r"[^A-Za-z0-9]+", "-", rows[0]["device"]).strip("-").lower()
-    out = Path(args.out_dir) / f"step_cost-{device}.json"
+    out = device_path(args.out_dir, "step_cost", rows[0]["device"])
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=1))
     print(f"wrote {out}")

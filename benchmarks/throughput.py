@@ -16,13 +16,14 @@ num_envs and SPS vs K.
 
 import argparse
 import json
-import re
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+
+from benchmarks.results_file import device_path, merge_rows
 
 GPU_SIZES = {"base_envs": 4096, "envs": (1024, 4096, 16384, 32768), "options": (2, 4, 8, 16, 32, 64),
              "seeds": (1, 4, 16), "chunks": 6, "chunk_iterations": 4, "eval_envs": 128}
@@ -240,12 +241,9 @@ def key(r: dict) -> tuple:
 
 
 def write(rows: list[dict], out_dir: Path) -> Path:
-    device = re.sub(r"[^A-Za-z0-9]+", "-", rows[0]["device"]).strip("-").lower()
-    path = out_dir / f"throughput-{device}.json"
-    old = json.loads(path.read_text()) if path.exists() else []
-    merged = {key(r): r for r in old}
-    merged.update({key(r): r for r in rows})
-    table = sorted(merged.values(), key=lambda r: (r["env"], r["name"], r["num_envs"], r["num_options"], r["num_seeds"]))
+    path = device_path(out_dir, "throughput", rows[0]["device"])
+    table = sorted(merge_rows(path, rows, key),
+                   key=lambda r: (r["env"], r["name"], r["num_envs"], r["num_options"], r["num_seeds"]))
     path.write_text(json.dumps(table, indent=1))
     lines = ["| name | env | envs | K | seeds | compile s | steady SPS | overall SPS | program MB | ms/iter | rollout ms |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
