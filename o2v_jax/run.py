@@ -149,7 +149,7 @@ class _StopFlag:
     either raises StopAtOnce, the chunk in flight unsaved (`sharding.wait_ready` lets it arrive
     mid-chunk). A scheduler's repeated SIGTERM before its SIGKILL then ends the run cleanly."""
 
-    finishing = False  # the loop is over, however it ended: only files are left to close
+    finishing = False  # the loop is over, however it ended: only files are left to write and close
 
     def __init__(self):
         self.signum = None
@@ -370,6 +370,32 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
     first_chunk = host["chunk"]
     last_record = task1_record = None
 
+    def write_results() -> dict:
+        """params.msgpack and summary.json of the complete run."""
+        train_time = time.perf_counter() - t_train
+        chunks_run = config.num_chunks - first_chunk
+        policy = sharding.to_host({"params": state.params, "obs_stats": state.obs_stats})
+        if main:
+            (out / "params.msgpack").write_bytes(serialization.to_bytes(policy))
+        summary = {
+            "env": config.env, "algo": config.algo, "device": jax.devices()[0].device_kind,
+            "steps": total, "num_seeds": config.num_seeds, "resumed_from_step": first_chunk * steps_per_chunk,
+            "wall_time_s": round(wall_before + time.perf_counter() - t_start, 2),
+            "num_devices": num_devices, "num_processes": jax.process_count(), "init_s": round(t_init, 2), "compile_s": round(t_compile, 2), "train_s": round(train_time, 2),
+            "sps_train": round(chunks_run * steps_per_chunk * config.num_seeds / max(train_time, 1e-9), 1),
+            "final_episode_return": None if last_record is None else last_record["episode_return"],
+            "final_episode_return_per_seed": None if last_record is None else last_record["episode_return_per_seed"],
+            "jax_version": jax.__version__, "versions": provenance.versions(), "host": provenance.host(),
+        }
+        if second_trainer is not None:
+            summary["transfer"] = {"task1": config.env, "task2": config.transfer_env, "switch_step": switch_chunk * steps_per_chunk,
+                                   "task1_final_return": None if task1_record is None else task1_record["episode_return"],
+                                   "task1_final_return_per_seed": None if task1_record is None
+                                   else task1_record["episode_return_per_seed"]}
+        if main:
+            (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        return summary
+
     def close_outputs():
         if bar is not None:
             bar.close()
@@ -414,31 +440,13 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
                     say(f"  step {step:>12,}  sps {sps:>10,.0f}  return {last_record['episode_return']}")
                 if stop.signum is not None and not last:
                     raise RunInterrupted(stop.signum, step, out)
+            # The run is complete: a signal from here on waits for its results to be written
+            # (milliseconds) rather than cutting them, as during the close.
+            stop.finishing = True
+            summary = write_results()
     except NonFiniteError as err:
         saved = checkpoint.available_steps(out)
         where = f"last good checkpoint: step {saved[-1]:,} in {out}" if saved else "no checkpoint was written"
         raise NonFiniteError(f"{err}; {where}") from None
-    train_time = time.perf_counter() - t_train
-    chunks_run = config.num_chunks - first_chunk
-    policy = sharding.to_host({"params": state.params, "obs_stats": state.obs_stats})
-    if main:
-        (out / "params.msgpack").write_bytes(serialization.to_bytes(policy))
-    summary = {
-        "env": config.env, "algo": config.algo, "device": jax.devices()[0].device_kind,
-        "steps": total, "num_seeds": config.num_seeds, "resumed_from_step": first_chunk * steps_per_chunk,
-        "wall_time_s": round(wall_before + time.perf_counter() - t_start, 2),
-        "num_devices": num_devices, "num_processes": jax.process_count(), "init_s": round(t_init, 2), "compile_s": round(t_compile, 2), "train_s": round(train_time, 2),
-        "sps_train": round(chunks_run * steps_per_chunk * config.num_seeds / max(train_time, 1e-9), 1),
-        "final_episode_return": None if last_record is None else last_record["episode_return"],
-        "final_episode_return_per_seed": None if last_record is None else last_record["episode_return_per_seed"],
-        "jax_version": jax.__version__, "versions": provenance.versions(), "host": provenance.host(),
-    }
-    if second_trainer is not None:
-        summary["transfer"] = {"task1": config.env, "task2": config.transfer_env, "switch_step": switch_chunk * steps_per_chunk,
-                               "task1_final_return": None if task1_record is None else task1_record["episode_return"],
-                               "task1_final_return_per_seed": None if task1_record is None
-                               else task1_record["episode_return_per_seed"]}
-    if main:
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
     say(f"done: {json.dumps(summary)}")
     return summary

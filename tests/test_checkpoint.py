@@ -268,6 +268,28 @@ def test_a_repeated_stop_signal_stops_the_loop_at_once_but_waits_for_the_files_t
     assert signal.getsignal(signal.SIGINT) is before  # restored after the teardown
 
 
+def test_stop_signals_while_a_complete_runs_results_are_written_cut_nothing(tmp_path, monkeypatch):
+    # The results (params.msgpack, summary.json) are written with the signals still caught, as the
+    # close: two Ctrl-Cs there used to meet Python's own handler (a KeyboardInterrupt, no summary).
+    from o2v_jax import run
+
+    honest = run.provenance.versions
+
+    def versions_with_two_signals():
+        signal.raise_signal(signal.SIGINT)
+        signal.raise_signal(signal.SIGINT)  # a second would stop a running loop at once
+        return honest()
+
+    monkeypatch.setattr(run.provenance, "versions", versions_with_two_signals)
+    out = tmp_path / "run"
+    try:
+        summary = train(replace(TINY, total_steps=512), out, QUIET)
+    except KeyboardInterrupt:  # let through, it would end pytest's whole session
+        pytest.fail("a stop signal while the results were written cut the run")
+    assert summary["steps"] == 512 and json.loads((out / "summary.json").read_text())["steps"] == 512
+    assert (out / "params.msgpack").stat().st_size > 0 and checkpoint.available_steps(out)[-1] == 512
+
+
 def run_command_in_a_process(body: str, timeout=120):
     """`o2v_jax.train.run_command(main)` as a command's process runs it; `body` defines main."""
     script = "import atexit, os, signal, sys, threading, time\nfrom o2v_jax.train import run_command\n" + body
