@@ -30,11 +30,6 @@ def solver(env) -> dict:
             "iterations": int(opt.iterations), "ls_iterations": int(opt.ls_iterations)}
 
 
-def with_solver(env, iterations: int, ls_iterations: int):
-    env.sys = env.sys.replace(opt=env.sys.opt.replace(iterations=iterations, ls_iterations=ls_iterations))
-    return env
-
-
 def rollout_fn(env, num_envs: int, steps: int):
     import jax
 
@@ -55,7 +50,7 @@ def measure(name: str, num_envs: int, steps: int, repeats: int) -> dict:
 
     default = make_env(name)
     settings = solver(default)
-    cheap = with_solver(make_env(name), **CHEAP)
+    cheap = make_env(name, CHEAP["iterations"], CHEAP["ls_iterations"])
     keys = jax.random.split(jax.random.PRNGKey(0), num_envs)
     state = jax.jit(jax.vmap(default.reset))(keys)
     actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, num_envs, default.action_size), minval=-1, maxval=1)

@@ -56,6 +56,11 @@ class TrainConfig:
     """Time limit; reaching it truncates the episode (bootstrapped, not terminal)."""
     action_repeat: int = 1
     """Physics steps per agent step."""
+    solver_iterations: int = 0
+    """MJX constraint-solver (Newton) iterations per physics step; 0: the env's own (Brax: 1 on ant
+    and humanoid, 4 on hopper, halfcheetah, walker2d; the XML's 8 elsewhere). MJX tasks only."""
+    solver_ls_iterations: int = 0
+    """Line-search iterations of each solver iteration; 0: the env's own (Brax: 4 or 50, as above)."""
     num_options: int = 4
     """K, the number of options (rows of `option_embeddings`)."""
     embed_dim: int = 40
@@ -252,6 +257,15 @@ def validate(config: TrainConfig) -> None:
     for name in positive:
         if getattr(config, name) <= 0:
             raise ConfigError(f"{name} must be positive, got {getattr(config, name)}")
+    if config.solver_iterations < 0 or config.solver_ls_iterations < 0:
+        raise ConfigError("solver_iterations and solver_ls_iterations must be >= 0 (0: the env's own)")
+    if config.solver_iterations or config.solver_ls_iterations:
+        from o2v_jax.envs import SOLVER_TUNABLE
+
+        for name in filter(None, (config.env, config.transfer_env)):
+            if name not in SOLVER_TUNABLE:
+                raise ConfigError(f"solver_iterations / solver_ls_iterations apply to the MJX tasks "
+                                  f"({', '.join(SOLVER_TUNABLE)}), not {name!r}")
     if config.iterations_per_chunk < 0:
         raise ConfigError("iterations_per_chunk must be >= 0")
     if config.first_seed < 0:

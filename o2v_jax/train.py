@@ -19,7 +19,8 @@ _CONFIG_FLAGS = {
     "total_steps": int, "num_envs": int, "unroll_length": int, "num_epochs": int, "num_minibatches": int,
     "episode_length": int, "action_repeat": int, "num_options": int, "embed_dim": int, "num_heads": int,
     "ff_dim": int, "dropout": float, "iterations_per_chunk": int, "seed": int, "num_seeds": int, "first_seed": int,
-    "gae_horizon": int, "max_action_std": float, "obs_clip": float,
+    "gae_horizon": int, "max_action_std": float, "obs_clip": float, "solver_iterations": int,
+    "solver_ls_iterations": int,
 }
 # flags with choices that set the TrainConfig field of the same name
 _CHOICE_FLAGS = ("critic_activation", "actor_activation", "kernel_init", "o2v_init", "update_mode", "advantage")

@@ -30,6 +30,30 @@ def test_paper_tasks_resolve_to_brax_mjx_envs():
     assert swimmer.backend == "mjx" and observation_size(swimmer) == 8 and swimmer.action_size == 2
 
 
+def test_a_solver_budget_replaces_what_it_names_and_reaches_the_trainers_physics():
+    from dataclasses import replace
+
+    from o2v_jax.config import ConfigError, TrainConfig, validate
+    from o2v_jax.engine import make_train
+
+    own = make_env("swimmer").sys.opt
+    cheap = make_env("swimmer", solver_iterations=1)
+    assert (int(cheap.sys.opt.iterations), int(cheap.sys.opt.ls_iterations)) == (1, int(own.ls_iterations))
+    assert int(own.iterations) != 1  # else the line above shows nothing
+    both = make_env("swimmer", 2, 3).sys.opt
+    assert (int(both.iterations), int(both.ls_iterations)) == (2, 3)
+    with pytest.raises(ValueError, match="no MJX solver options"):
+        make_env("point_goals", solver_iterations=1)
+
+    config = TrainConfig(env="swimmer", num_envs=4, unroll_length=8, num_minibatches=2, solver_ls_iterations=5)
+    physics = make_train(config).env.unwrapped.sys.opt
+    assert (int(physics.iterations), int(physics.ls_iterations)) == (int(own.iterations), 5)
+    with pytest.raises(ConfigError, match="apply to the MJX tasks .*not 'point_goals'"):
+        validate(replace(config, env="point_goals"))
+    with pytest.raises(ConfigError, match="must be >= 0"):
+        validate(replace(config, solver_iterations=-1))
+
+
 def test_swimmer_fluid_forces_match_mujoco_c():
     """MJX's inertia-box fluid model on Brax's swimmer agrees with MuJoCo's C implementation,
     so the MJX port keeps the viscous medium."""

@@ -46,14 +46,32 @@ for _name in dmc.TASKS:  # DM Control (MuJoCo Playground, the `dmc` extra), buil
     _FACTORIES[_name] = (lambda n: lambda **kw: dmc.PlaygroundEnv(n, **kw))(_name)
 
 ENV_NAMES = tuple(sorted(_FACTORIES))
+# Brax pipeline envs on MJX: their constraint solver's budget is `sys.opt` (see with_solver).
+SOLVER_TUNABLE = tuple(sorted(BRAX_MJX + ("swimmer",)))
 
 
-def make_env(name: str, **kwargs) -> Env:
-    """The unwrapped single-instance environment called `name`."""
+def make_env(name: str, solver_iterations: int = 0, solver_ls_iterations: int = 0, **kwargs) -> Env:
+    """The unwrapped single-instance environment called `name`; non-zero solver budgets replace
+    the env's own (see with_solver)."""
     if name not in _FACTORIES:
         raise KeyError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")
     serialise_cpu_lapack_for([name])  # too late once JAX has started: the entry points call it first
-    return _FACTORIES[name](**kwargs)
+    env = _FACTORIES[name](**kwargs)
+    if solver_iterations or solver_ls_iterations:
+        env = with_solver(env, solver_iterations, solver_ls_iterations)
+    return env
+
+
+def with_solver(env: Env, iterations: int = 0, ls_iterations: int = 0) -> Env:
+    """`env` with MJX's solver budget replaced where non-zero. Under vmap MJX's solver loops run
+    until the slowest env of the batch has converged, so the budget, not the average need, sets a
+    batched step's cost (benchmarks/README.md: halfcheetah 9x cheaper at ant's 1 / 4)."""
+    if not hasattr(getattr(env, "sys", None), "opt"):
+        raise ValueError(f"{type(env).__name__} has no MJX solver options to set")
+    opt = env.sys.opt
+    env.sys = env.sys.replace(opt=opt.replace(iterations=iterations or int(opt.iterations),
+                                              ls_iterations=ls_iterations or int(opt.ls_iterations)))
+    return env
 
 
 def observation_size(env: Env) -> int:
