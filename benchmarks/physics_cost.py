@@ -2,14 +2,17 @@
 
     python -m benchmarks.physics_cost                          # ant hopper halfcheetah walker2d, 4096 envs (GPU)
     python -m benchmarks.physics_cost --num-envs 128 --steps 100  # a CPU
+    python -m benchmarks.physics_cost --envs halfcheetah --budget 4 8 --num-envs 64 --steps 100
 
 For each task: the physics settings Brax's MJX model uses (substeps per agent step, timestep,
 constraint-solver iterations and line-search iterations), the time of a batched env step with
-those settings and with Brax's ant/humanoid solver budget (1 iteration, 4 line-search
-iterations), and how far the cheap solver's trajectory drifts from the default one (max |qpos|
-difference after `--steps` steps of the same random actions from the same states), next to the
-drift that a 1e-6 nudge of the initial qpos causes under the default solver (how chaotic the
-task is anyway). Rows go to benchmarks/results/physics-<device>.json.
+those settings and with a cheaper solver budget (`--budget`; default Brax's ant/humanoid 1
+iteration, 4 line-search iterations), how far the cheap solver's trajectory drifts from the
+default one (max |qpos| difference after `--steps` steps of the same random actions from the
+same states), next to the drift that a 1e-6 nudge of the initial qpos causes under the default
+solver (how chaotic the task is anyway), and how many envs' states go non-finite within
+`--stability-steps` random-action steps under each budget (a diverged env is a NaN in training).
+Rows go to benchmarks/results/physics-<device>.json.
 """
 
 import argparse
@@ -21,7 +24,7 @@ import numpy as np
 
 from benchmarks.results_file import device_path, merge_rows
 
-CHEAP = {"iterations": 1, "ls_iterations": 4}  # Brax's settings for MJX ant and humanoid
+BRAX_CHEAP = (1, 4)  # Brax's solver iterations and line-search iterations for MJX ant and humanoid
 
 
 def solver(env) -> dict:
@@ -43,18 +46,29 @@ def rollout_fn(env, num_envs: int, steps: int):
     return jax.jit(run)
 
 
-def measure(name: str, num_envs: int, steps: int, repeats: int) -> dict:
+def nonfinite_envs(env, state, steps: int) -> int:
+    """Envs whose state goes non-finite within `steps` uniform random actions (a fixed key)."""
+    import jax
+    import jax.numpy as jnp
+
+    actions = jax.random.uniform(jax.random.PRNGKey(2), (steps, *state.obs.shape[:1], env.action_size),
+                                 minval=-1, maxval=1)
+    _, qpos = rollout_fn(env, state.obs.shape[0], steps)(state, actions)
+    return int(jnp.sum(~jnp.all(jnp.isfinite(qpos), axis=(0, 2))))
+
+
+def measure(name: str, num_envs: int, steps: int, repeats: int, budget=BRAX_CHEAP, stability_steps: int = 0) -> dict:
     import jax
 
     from o2v_jax.envs import make_env
 
     default = make_env(name)
     settings = solver(default)
-    cheap = make_env(name, CHEAP["iterations"], CHEAP["ls_iterations"])
+    cheap = make_env(name, *budget)
     keys = jax.random.split(jax.random.PRNGKey(0), num_envs)
     state = jax.jit(jax.vmap(default.reset))(keys)
     actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, num_envs, default.action_size), minval=-1, maxval=1)
-    out = {"env": name, **settings}
+    out = {"env": name, **settings, "cheap_iterations": budget[0], "cheap_ls_iterations": budget[1]}
     trajectories = {}
     for label, env in (("default", default), ("cheap", cheap)):
         run = rollout_fn(env, num_envs, steps)
@@ -74,6 +88,10 @@ def measure(name: str, num_envs: int, steps: int, repeats: int) -> dict:
     out["cheap_vs_default_qpos_drift"] = round(drift(trajectories["cheap"], trajectories["default"]), 5)
     out["nudge_1e-6_qpos_drift"] = round(drift(np.asarray(qpos_nudged), trajectories["default"]), 5)
     out["speedup"] = round(out["default_ms_per_step"] / out["cheap_ms_per_step"], 2)
+    if stability_steps:
+        out["stability_steps"] = stability_steps
+        for label, env in (("default", default), ("cheap", cheap)):
+            out[f"{label}_nonfinite_envs"] = nonfinite_envs(env, state, stability_steps)
     return out
 
 
@@ -83,8 +101,14 @@ def main(argv=None) -> int:
     p.add_argument("--num-envs", type=int, default=4096)
     p.add_argument("--steps", type=int, default=200, help="agent steps per timed rollout (and the drift horizon)")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--budget", type=int, nargs=2, default=list(BRAX_CHEAP), metavar=("ITERATIONS", "LS_ITERATIONS"),
+                   help="the cheaper solver budget to compare (default: Brax's ant/humanoid 1 4)")
+    p.add_argument("--stability-steps", type=int, default=0,
+                   help="also count the envs that go non-finite within this many random steps (0: skip)")
     p.add_argument("--out-dir", default="benchmarks/results")
     args = p.parse_args(argv)
+    if min(args.budget) < 1:
+        p.error(f"--budget takes two positive counts, got {args.budget}")
     from o2v_jax.xla_setup import serialise_cpu_lapack_for
 
     serialise_cpu_lapack_for(args.envs)
@@ -94,9 +118,11 @@ def main(argv=None) -> int:
     from o2v_jax import provenance
 
     path = device_path(args.out_dir, "physics", device)
-    key = lambda r: (r["env"], r["num_envs"], r["steps"])
+    # rows from before --budget compared Brax's 1 / 4
+    key = lambda r: (r["env"], r["num_envs"], r["steps"], r.get("cheap_iterations", 1), r.get("cheap_ls_iterations", 4))
     for name in args.envs:
-        row = dict(measure(name, args.num_envs, args.steps, args.repeats), num_envs=args.num_envs, steps=args.steps,
+        row = dict(measure(name, args.num_envs, args.steps, args.repeats, tuple(args.budget), args.stability_steps),
+                   num_envs=args.num_envs, steps=args.steps,
                    device=device, jax_version=jax.__version__, versions=provenance.versions())
         print(json.dumps(row), flush=True)
         rows = merge_rows(path, [row], key)  # written after each task, so a cut run keeps what it measured

@@ -333,10 +333,29 @@ def test_physics_cost_replaces_only_the_measured_tasks_row(tmp_path, monkeypatch
            {"env": "hopper", "num_envs": 64, "steps": 100, "default_ms_per_step": 12.8},
            {"env": "hopper", "num_envs": 4096, "steps": 200, "default_ms_per_step": 14.6}]
     path.write_text(json.dumps(old))
-    monkeypatch.setattr(physics_cost, "measure", lambda name, *a: {"env": name, "default_ms_per_step": 1.0})
+    monkeypatch.setattr(physics_cost, "measure", lambda name, n, steps, repeats, budget, stability: {
+        "env": name, "default_ms_per_step": 1.0, "cheap_iterations": budget[0], "cheap_ls_iterations": budget[1]})
     assert physics_cost.main(["--envs", "hopper", "humanoid", "--num-envs", "64", "--steps", "100",
                               "--out-dir", str(tmp_path)]) == 0
     rows = json.loads(path.read_text())
     assert [(r["env"], r["num_envs"], r["default_ms_per_step"]) for r in rows] == [
         ("ant", 64, 10.8), ("hopper", 4096, 14.6), ("hopper", 64, 1.0), ("humanoid", 64, 1.0)]
     assert rows[-1]["versions"]["jax"] == jax.__version__
+    # another budget is another row: Brax's 1 / 4 row of hopper stays
+    assert physics_cost.main(["--envs", "hopper", "--num-envs", "64", "--steps", "100", "--budget", "4", "8",
+                              "--out-dir", str(tmp_path)]) == 0
+    rows = json.loads(path.read_text())
+    assert [(r["env"], r["num_envs"], r["cheap_iterations"]) for r in rows if "cheap_iterations" in r] == [
+        ("hopper", 64, 1), ("humanoid", 64, 1), ("hopper", 64, 4)]
+
+
+def test_physics_cost_counts_the_envs_whose_state_goes_non_finite():
+    from benchmarks.physics_cost import nonfinite_envs
+    from o2v_jax.envs import make_env
+
+    env = make_env("swimmer")  # no contacts: the cheapest MJX task to step
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 3))
+    assert nonfinite_envs(env, state, steps=4) == 0
+    poisoned = state.replace(pipeline_state=state.pipeline_state.replace(
+        qvel=state.pipeline_state.qvel.at[1, 0].set(jnp.nan)))  # env 1 diverges on its first step
+    assert nonfinite_envs(env, poisoned, steps=4) == 1
