@@ -9,8 +9,9 @@ constraint-solver iterations and line-search iterations), the time of a batched 
 those settings and with a cheaper solver budget (`--budget`; default Brax's ant/humanoid 1
 iteration, 4 line-search iterations), how far the cheap solver's trajectory drifts from the
 default one (max |qpos| difference after `--steps` steps of the same random actions from the
-same states), next to the drift that a 1e-6 nudge of the initial qpos causes under the default
-solver (how chaotic the task is anyway), and how many envs' states go non-finite within
+same states) and in how many envs the two trajectories are bit-identical, next to the drift
+that a 1e-6 nudge of the initial qpos causes under the default solver (how chaotic the task is
+anyway), and how many envs' states go non-finite within
 `--stability-steps` random-action steps under each budget (a diverged env is a NaN in training).
 Rows go to benchmarks/results/physics-<device>.json.
 """
@@ -86,6 +87,8 @@ def measure(name: str, num_envs: int, steps: int, repeats: int, budget=BRAX_CHEA
     _, qpos_nudged = rollout_fn(default, num_envs, steps)(nudged, actions)
     drift = lambda a, b: float(np.nanmedian(np.max(np.abs(a - b)[-1], axis=-1)))
     out["cheap_vs_default_qpos_drift"] = round(drift(trajectories["cheap"], trajectories["default"]), 5)
+    # a budget the solver never runs out of gives the default's physics bit for bit
+    out["cheap_identical_envs"] = int(np.sum(np.all(trajectories["cheap"] == trajectories["default"], axis=(0, 2))))
     out["nudge_1e-6_qpos_drift"] = round(drift(np.asarray(qpos_nudged), trajectories["default"]), 5)
     out["speedup"] = round(out["default_ms_per_step"] / out["cheap_ms_per_step"], 2)
     if stability_steps:

@@ -355,6 +355,8 @@ class Trainer:
         metrics.update(self.agent.rollout_metrics(traj.extras))
         metrics.update(finished)
         metrics["reward_mean"] = jnp.mean(traj.reward)
+        # A diverged simulation (NaN state) poisons every loss; counted here so the error names it.
+        metrics["diverged_env_steps"] = jnp.sum(~jnp.all(jnp.isfinite(traj.next_obs), axis=-1)).astype(jnp.float32)
         new_state = state.replace(
             params=params, opt_state=opt_state, obs_stats=obs_stats, env_state=carry.env_state,
             agent_carry=carry.agent_carry, episode=carry.episode, key=key, iteration=state.iteration + 1,

@@ -184,7 +184,14 @@ def _catch_stop_signals(teardown=lambda: None):
 
 
 def check_finite(metrics: dict, step: int) -> None:
-    """Raise NonFiniteError naming the first non-finite metric (and seed) of a chunk."""
+    """Raise NonFiniteError naming the first non-finite metric (and seed) of a chunk; a diverged
+    simulation first, since it makes every other metric non-finite."""
+    diverged = np.asarray(metrics.get("diverged_env_steps", 0.0)).reshape(-1)
+    bad = np.flatnonzero(~(diverged == 0))
+    if bad.size:
+        raise NonFiniteError(f"the physics diverged at step {step:,} (seed {int(bad[0])}): non-finite observations "
+                             f"in {float(diverged[bad[0]]):.3g} env steps per iteration (a solver budget below the "
+                             f"env's own, --solver-iterations / --solver-ls-iterations, is one cause)")
     for name, value in metrics.items():
         if name in MAY_BE_NAN:
             continue

@@ -175,6 +175,23 @@ def test_non_finite_parameters_stop_the_run_and_keep_the_last_good_checkpoint(tm
     assert host["step"] == 512 and all(bool(jnp.all(jnp.isfinite(p))) for p in jax.tree.leaves(state.params))
 
 
+def test_a_diverged_simulation_is_named_as_such_before_the_metrics_it_poisons(tmp_path, monkeypatch, finished_run):
+    from o2v_jax.envs.toy import PointGoals
+    from o2v_jax.run import check_finite
+
+    # the host's check, alone: seed 1's physics diverged, and every metric of both seeds is NaN
+    metrics = {"action_approx_kl": np.array([np.nan, np.nan]), "diverged_env_steps": np.array([0.0, 2.5])}
+    with pytest.raises(NonFiniteError, match=r"physics diverged at step 512 \(seed 1\): .* in 2.5 env steps"):
+        check_finite(metrics, 512)
+    assert all(json.loads(line)["diverged_env_steps"] == 0 for line in (finished_run / "metrics.jsonl").open())
+
+    honest = PointGoals.step
+    monkeypatch.setattr(PointGoals, "step", lambda self, state, action: (
+        lambda new: new.replace(obs=new.obs * jnp.nan))(honest(self, state, action)))
+    with pytest.raises(NonFiniteError, match=r"physics diverged at step 256 \(seed 0\).*no checkpoint was written"):
+        train(replace(TINY, total_steps=512), tmp_path / "run", QUIET)
+
+
 def test_non_finite_loss_from_the_command_line_exits_3_with_one_line(tmp_path, capsys):
     # The command's main in-process (the SIGINT test above runs the real process): TINY's shapes,
     # so its programs are the ones this module has compiled already; reward scaling is a leaf.
