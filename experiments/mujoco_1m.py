@@ -133,6 +133,13 @@ def cut_off(key: str, err) -> int:
     return err.exit_code
 
 
+def failed(key: str, err) -> int:
+    """A pair whose training went non-finite: one line, exit 3 as the train command (its last good
+    checkpoint is kept; the pairs before it are saved)."""
+    print(f"error: {key}: {err} (the pairs before it are saved)", file=sys.stderr, flush=True)
+    return 3
+
+
 def run_dir(runs_dir, task: str, algo: str, changes: tuple[str, ...] = ()) -> Path:
     """Where a pair's run lives (its checkpoints and metrics; --re-eval reads it back); an
     ablation's (`--set` changes) beside the protocol's, never in its place."""
@@ -732,7 +739,7 @@ def main(argv=None) -> int:
         save(record, out)
         report(record, readme, plots)
         return 0
-    from o2v_jax.run import RunInterrupted
+    from o2v_jax.run import NonFiniteError, RunInterrupted
 
     device = jax.devices()[0].device_kind
     table = record.setdefault("ablations", {}) if changes else record["pairs"]
@@ -758,6 +765,8 @@ def main(argv=None) -> int:
                 r = run_pair(task, algo, args, Path(args.runs_dir))
             except RunInterrupted as err:
                 return cut_off(key, err)
+            except NonFiniteError as err:
+                return failed(key, err)
             put_row(table, key, r, alone_ok=True)
             s = mean_se(r["final_return"])
             print(f"{key}: final {fmt(s['mean'])} ± {fmt(s['se'])} (n={s['n']}), eval "

@@ -21,7 +21,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from experiments.mujoco_1m import (config_record, cut_off, final_returns, fmt, init_record, mean_curve, mean_se,
+from experiments.mujoco_1m import (config_record, cut_off, failed, final_returns, fmt, init_record, mean_curve, mean_se,
                                    merge_files, o2v_init_of, provenance_record, train_or_resume, up_to_date,
                                    write_record, write_section)
 
@@ -212,7 +212,7 @@ def main(argv=None) -> int:
         if args.num_envs is None or not configs_valid(
                 transfer_config(pair, algo, args) for pair in args.pairs for algo in args.algos):
             return 2
-        from o2v_jax.run import RunInterrupted
+        from o2v_jax.run import NonFiniteError, RunInterrupted
 
         device = jax.devices()[0].device_kind
         for pair in args.pairs:
@@ -228,6 +228,8 @@ def main(argv=None) -> int:
                     r = run_pair(pair, algo, args)
                 except RunInterrupted as err:
                     return cut_off(key, err)
+                except NonFiniteError as err:
+                    return failed(key, err)
                 record["pairs"][key] = r
                 save(record, out)
                 s1, s2 = mean_se(r["task1_return"]), mean_se(r["task2_return"])

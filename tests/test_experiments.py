@@ -476,6 +476,25 @@ def test_a_pair_cut_off_by_a_signal_exits_128_plus_signal_and_says_the_command_r
     assert not (tmp_path / "r.json").exists()
 
 
+@pytest.mark.parametrize("script", ["mujoco_1m", "transfer"])
+def test_a_pair_that_goes_non_finite_exits_3_with_one_error_line(script, tmp_path, monkeypatch, capsys):
+    import importlib
+
+    from o2v_jax.run import NonFiniteError
+
+    module = importlib.import_module(f"experiments.{script}")
+
+    def diverged(*args, **kwargs):
+        raise NonFiniteError("the physics diverged at step 32,768 (seed 0); no checkpoint was written")
+
+    monkeypatch.setattr(module, "run_pair", diverged)
+    argv = ["--tasks", "hopper"] if script == "mujoco_1m" else ["--pairs", "cartpole"]
+    assert module.main(argv + ["--algos", "ppo", "--seeds", "1", "--out", str(tmp_path / "r.json")]) == 3
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "physics diverged at step 32,768" in err and err.count("\n") == 0, err
+    assert not (tmp_path / "r.json").exists()
+
+
 def test_todo_lists_the_pairs_without_a_row_of_the_protocol_and_why(tmp_path, capsys):
     """--todo names each (task, algo) pair that has no row, too few seeds or steps, or a config the
     protocol no longer trains (its differing fields); a row of the protocol at either device's
