@@ -11,8 +11,8 @@ iteration, 4 line-search iterations), how far the cheap solver's trajectory drif
 default one (max |qpos| difference after `--steps` steps of the same random actions from the
 same states) and in how many envs the two trajectories are bit-identical, next to the drift
 that a 1e-6 nudge of the initial qpos causes under the default solver (how chaotic the task is
-anyway), and how many envs' states go non-finite within
-`--stability-steps` random-action steps under each budget (a diverged env is a NaN in training).
+anyway), and how many envs' states go non-finite within `--stability-steps` random-action
+steps under each budget (a diverged env is a NaN in training).
 Rows go to benchmarks/results/physics-<device>.json.
 """
 

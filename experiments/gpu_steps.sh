@@ -35,6 +35,11 @@ case "$STEP:$DEV" in
     XLA_FLAGS=--xla_gpu_enable_triton_gemm=false timeout 250 python -m benchmarks.throughput --algos o2v --no-brax --out-dir $OUT/notriton ;;
   # issue 3/4: the recompute's next-value bootstraps at Brax's ant size (~2 min)
   rc:*) timeout ${T:-300} python -m benchmarks.recompute_cost --num-envs 4096 | tail -1 > $OUT/recompute_cost.json ;;
+  # issue 4: the line-search cap that keeps the physics (4 / 8; 8 / 8 on humanoidstandup), at GPU scale
+  phys:*) timeout ${T:-400} python -m benchmarks.physics_cost --envs halfcheetah hopper walker2d --num-envs 4096 --steps 200 \
+            --budget 4 8 --stability-steps 1000 --out-dir $OUT
+          timeout 150 python -m benchmarks.physics_cost --envs humanoidstandup --num-envs 4096 --steps 200 --budget 8 8 \
+            --stability-steps 1000 --out-dir $OUT ;;
   seeds:*) timeout 560 python -m benchmarks.throughput --sweep seeds --algos o2v --no-brax --seeds 1 16 --seed-envs 64 --out-dir $OUT/seeds64 ;;
   *) echo "unknown step $STEP"; exit 2 ;;
 esac
