@@ -58,9 +58,10 @@ class TrainConfig:
     """Physics steps per agent step."""
     solver_iterations: int = 0
     """MJX constraint-solver (Newton) iterations per physics step; 0: the env's own (Brax: 1 on ant
-    and humanoid, 4 on hopper, halfcheetah, walker2d; the XML's 8 elsewhere). MJX tasks only."""
+    and humanoid, 4 on hopper, halfcheetah, walker2d; elsewhere the XML's, 8 on humanoidstandup)."""
     solver_ls_iterations: int = 0
-    """Line-search iterations of each solver iteration; 0: the env's own (Brax: 4 or 50, as above)."""
+    """Line-search iterations per solver iteration; 0: the env's own (4 on ant and humanoid, 50 on
+    the others above). 8 keeps most envs' physics bit for bit at a fraction of the cost."""
     num_options: int = 4
     """K, the number of options (rows of `option_embeddings`)."""
     embed_dim: int = 40

@@ -64,8 +64,9 @@ def make_env(name: str, solver_iterations: int = 0, solver_ls_iterations: int = 
 
 def with_solver(env: Env, iterations: int = 0, ls_iterations: int = 0) -> Env:
     """`env` with MJX's solver budget replaced where non-zero. Under vmap MJX's solver loops run
-    until the slowest env of the batch has converged, so the budget, not the average need, sets a
-    batched step's cost (benchmarks/README.md: halfcheetah 9x cheaper at ant's 1 / 4)."""
+    until the slowest env of the batch has converged, so the cap, not the average need, sets a
+    batched step's cost: a line search capped at 8 keeps most envs' physics bit for bit at 1.7-4x
+    less (benchmarks/README.md), where one Newton iteration makes halfcheetah diverge."""
     if not hasattr(getattr(env, "sys", None), "opt"):
         raise ValueError(f"{type(env).__name__} has no MJX solver options to set")
     opt = env.sys.opt
