@@ -78,8 +78,11 @@ def _entropy_coefs(config: TrainConfig) -> str:
 def describe(config: TrainConfig, num_devices: int = 1) -> str:
     hp = config.hparams
     hosts = f" processes={jax.process_count()}" if jax.process_count() > 1 else ""
+    own = lambda n: n or "env's"
+    physics = (f" solver={own(config.solver_iterations)}/{own(config.solver_ls_iterations)}"
+               if config.solver_iterations or config.solver_ls_iterations else "")
     return (
-        f"o2v_jax: algo={config.algo} env={config.env} device={jax.devices()[0].device_kind} "
+        f"o2v_jax: algo={config.algo} env={config.env}{physics} device={jax.devices()[0].device_kind} "
         f"({jax.default_backend()}) devices={num_devices}{hosts}\n"
         f"  steps={config.steps_total:,} seeds={config.num_seeds} "
         f"num_envs={config.num_envs} unroll={config.unroll_length} batch={config.batch_size} "

@@ -48,6 +48,9 @@ def test_a_solver_budget_replaces_what_it_names_and_reaches_the_trainers_physics
     config = TrainConfig(env="swimmer", num_envs=4, unroll_length=8, num_minibatches=2, solver_ls_iterations=5)
     physics = make_train(config).env.unwrapped.sys.opt
     assert (int(physics.iterations), int(physics.ls_iterations)) == (int(own.iterations), 5)
+    from o2v_jax.run import describe
+
+    assert "env=swimmer solver=env's/5 " in describe(config) and "solver=" not in describe(replace(config, solver_ls_iterations=0))
     with pytest.raises(ConfigError, match="apply to the MJX tasks .*not 'point_goals'"):
         validate(replace(config, env="point_goals"))
     with pytest.raises(ConfigError, match="must be >= 0"):
