@@ -440,7 +440,8 @@ def make_train(config: TrainConfig, mesh=None, frozen: tuple[str, ...] = ()) -> 
     """`mesh`: a one-axis `jax.sharding.Mesh` (see `o2v_jax.sharding`) to split the envs and
     every minibatch over; the state must then be placed with `sharding.state_shardings`."""
     validate(config)
-    base_env = make_env(config.env, config.solver_iterations, config.solver_ls_iterations)
+    base_env = make_env(config.env, solver_iterations=config.solver_iterations,
+                        solver_ls_iterations=config.solver_ls_iterations)
     env = wrap_for_training(base_env, config.num_envs, config.episode_length, config.action_repeat)
     obs_size = observation_size(base_env)
     agent = make_agent(config, obs_size, base_env.action_size)

@@ -34,7 +34,8 @@ def episode_rollout(trainer, episodes: int, deterministic: bool = False, record:
     from o2v_jax.envs import make_env
 
     config, agent = trainer.config, trainer.agent
-    base = make_env(config.env, config.solver_iterations, config.solver_ls_iterations)  # the physics it trained on
+    base = make_env(config.env, solver_iterations=config.solver_iterations,
+               solver_ls_iterations=config.solver_ls_iterations)  # the physics it trained on
     env = VmapWrapper(EpisodeWrapper(base, config.episode_length, config.action_repeat),
                       batch_size=episodes)
     num_steps = -(-config.episode_length // config.action_repeat)
