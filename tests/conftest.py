@@ -20,3 +20,16 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 for flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false"):
     if flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+
+
+
+def pytest_sessionfinish(session, exitstatus):
+    # Once an xdist worker has reported its session finished, pytest's own cleanup runs gc five
+    # times; over the ~1M objects a worker holds by then (jax, brax, MuJoCo and their caches) that
+    # took 4.8-4.9 s on these cores, against execnet's 5 s grace, after which it SIGINTs the worker
+    # (the log then ended with an unraisable KeyboardInterrupt in jax's gc callback). Collect once
+    # here, while xdist still waits, and freeze what survives, so those five passes skip it.
+    import gc
+
+    gc.collect()
+    gc.freeze()
