@@ -52,9 +52,9 @@ def nonfinite_envs(env, state, steps: int) -> int:
     import jax
     import jax.numpy as jnp
 
-    actions = jax.random.uniform(jax.random.PRNGKey(2), (steps, *state.obs.shape[:1], env.action_size),
-                                 minval=-1, maxval=1)
-    _, qpos = rollout_fn(env, state.obs.shape[0], steps)(state, actions)
+    num_envs = state.obs.shape[0]
+    actions = jax.random.uniform(jax.random.PRNGKey(2), (steps, num_envs, env.action_size), minval=-1, maxval=1)
+    _, qpos = rollout_fn(env, num_envs, steps)(state, actions)
     return int(jnp.sum(~jnp.all(jnp.isfinite(qpos), axis=(0, 2))))
 
 
@@ -65,7 +65,7 @@ def measure(name: str, num_envs: int, steps: int, repeats: int, budget=BRAX_CHEA
 
     default = make_env(name)
     settings = solver(default)
-    cheap = make_env(name, *budget)
+    cheap = make_env(name, solver_iterations=budget[0], solver_ls_iterations=budget[1])
     keys = jax.random.split(jax.random.PRNGKey(0), num_envs)
     state = jax.jit(jax.vmap(default.reset))(keys)
     actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, num_envs, default.action_size), minval=-1, maxval=1)

@@ -22,7 +22,6 @@ for flag in ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitter
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
 
 
-
 def pytest_sessionfinish(session, exitstatus):
     # Once an xdist worker has reported its session finished, pytest's own cleanup runs gc five
     # times; over the ~1M objects a worker holds by then (jax, brax, MuJoCo and their caches) that
