@@ -31,12 +31,9 @@ def episode_rollout(trainer, episodes: int, deterministic: bool = False, record:
     import jax.numpy as jnp
     from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 
-    from o2v_jax.envs import make_env
-
     config, agent = trainer.config, trainer.agent
-    base = make_env(config.env, solver_iterations=config.solver_iterations,
-               solver_ls_iterations=config.solver_ls_iterations)  # the physics it trained on
-    env = VmapWrapper(EpisodeWrapper(base, config.episode_length, config.action_repeat),
+    # the trainer's own env, unwrapped: the physics it trained on (a solver budget included)
+    env = VmapWrapper(EpisodeWrapper(trainer.env.unwrapped, config.episode_length, config.action_repeat),
                       batch_size=episodes)
     num_steps = -(-config.episode_length // config.action_repeat)
 

@@ -162,7 +162,7 @@ class EndsAtFirstGoal(PointGoals):
 
 
 def test_evaluate_counts_nothing_an_episode_earns_after_its_end(trained_run, monkeypatch):
-    monkeypatch.setattr("o2v_jax.envs.make_env", lambda name, **kwargs: EndsAtFirstGoal())
+    monkeypatch.setattr("o2v_jax.engine.make_env", lambda name, **kwargs: EndsAtFirstGoal())
     record = evaluate_cli.evaluate(trained_run, episodes=EPISODES, deterministic=True, write=False)
     returns = np.array(record["returns"])
     assert np.all(np.isfinite(returns)), returns
