@@ -29,7 +29,7 @@ import math
 import sys
 import time
 import warnings
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -457,18 +457,32 @@ def extends(old: dict | None, first: int, alone_ok: bool) -> bool:
     return bool(first) and not (old is None and alone_ok) and (old is None or old.get("first_seed", 0) != first)
 
 
-def extend_row(old: dict | None, new: dict) -> dict:
+@dataclass(frozen=True)
+class RowShape:
+    """What extend_row joins and compares of a results file's rows (this script's, or
+    experiments/transfer.py's TRANSFER_ROWS)."""
+
+    per_seed: tuple[str, ...]  # per-seed lists, concatenated
+    same: tuple[str, ...]  # fields the two parts must agree on
+
+
+MUJOCO_ROWS = RowShape(per_seed=("final_return", "eval_return", "steps_to_90pct"),
+                       same=("device", "num_envs", "steps", "set"))
+
+
+def extend_row(old: dict | None, new: dict, key: str | None = None, shape: RowShape = MUJOCO_ROWS) -> dict:
     """The row of seeds 0..N-1 with a row of seeds N.. (`--first-seed N`) appended: per-seed
     lists and curves concatenated, wall times summed, each part's own device, timings, versions
     and host under `parts`. ValueError unless `old` has exactly N seeds of the same task, algo,
     device, envs, steps, log points and config (for rows without a config, the same O2V init)."""
     from o2v_jax.config import from_dict, to_dict
 
-    key, first = pair_key(new["task"], new["algo"], tuple(new.get("set", []))), new["first_seed"]
+    key = key or pair_key(new["task"], new["algo"], tuple(new.get("set", [])))
+    first = new["first_seed"]
     why = not_extendable(key, old, first)
     if why:
         raise ValueError(why)
-    for field in ("device", "num_envs", "steps", "set"):
+    for field in shape.same:
         if old.get(field) != new.get(field):
             raise ValueError(f"{key}: the rows differ in {field} ({old.get(field)!r} vs {new.get(field)!r})")
     if old["curve"]["step"] != new["curve"]["step"]:
@@ -485,7 +499,7 @@ def extend_row(old: dict | None, new: dict) -> dict:
                   wall_s=round(old["wall_s"] + new["wall_s"], 1),
                   curve={"step": old["curve"]["step"],
                          "return_per_seed": old["curve"]["return_per_seed"] + new["curve"]["return_per_seed"]},
-                  **{k: old[k] + new[k] for k in ("final_return", "eval_return", "steps_to_90pct")})
+                  **{k: old[k] + new[k] for k in shape.per_seed})
     if "train_wall_s" in old and "train_wall_s" in new:
         merged["train_wall_s"] = round(old["train_wall_s"] + new["train_wall_s"], 2)
     else:
@@ -495,14 +509,14 @@ def extend_row(old: dict | None, new: dict) -> dict:
     return merged
 
 
-def put_row(table: dict, key: str, row: dict, alone_ok: bool = False) -> None:
+def put_row(table: dict, key: str, row: dict, alone_ok: bool = False, shape: RowShape = MUJOCO_ROWS) -> None:
     """Put a result row under `key`: a row of seeds N.. (`--first-seed N`) extends the row of
     seeds 0..N-1 there (extend_row), replaces an earlier row of the same seeds N.. (a rerun) and,
     with `alone_ok` (a side file of these seeds only), stands alone where there is no row; any
     other row replaces its key's."""
     old = table.get(key)
     if extends(old, row.get("first_seed", 0), alone_ok):
-        row = extend_row(old, row)
+        row = extend_row(old, row, key, shape)
     table[key] = row
 
 
@@ -522,19 +536,23 @@ def merge(record: dict, side: dict) -> None:
         record.setdefault("param_counts", {}).setdefault(task, {}).update(counts)
 
 
-def merge_files(record: dict, paths) -> bool:
-    """`--merge`: merge every side file into `record`; False (one error line, nothing merged)
-    if any is missing."""
+def merge_files(record: dict, paths, merge_one=merge) -> bool:
+    """`--merge`: merge every side file into `record` (`merge_one(record, side)`: this script's
+    `merge` or experiments/transfer.py's); False (one error line, nothing merged) if any is
+    missing or cannot be merged."""
     missing = [f for f in paths if not Path(f).is_file()]
     if missing:
         print(f"error: no such file to merge: {', '.join(missing)}", file=sys.stderr)
         return False
+    merged = json.loads(json.dumps(record))  # into a copy, so that a failure leaves `record` as it was
     try:
         for f in paths:
-            merge(record, json.loads(Path(f).read_text()))
+            merge_one(merged, json.loads(Path(f).read_text()))
     except ValueError as err:
         print(f"error: {err}; nothing merged", file=sys.stderr)
         return False
+    record.clear()
+    record.update(merged)
     return True
 
 

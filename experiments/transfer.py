@@ -21,9 +21,9 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from experiments.mujoco_1m import (config_record, cut_off, failed, final_returns, fmt, init_record, mean_curve, mean_se,
-                                   merge_files, o2v_init_of, provenance_record, train_or_resume, up_to_date,
-                                   write_record, write_section)
+from experiments.mujoco_1m import (RowShape, config_record, cut_off, extends, failed, final_returns, fmt, init_record,
+                                   mean_curve, mean_se, merge_files, not_extendable, o2v_init_of, provenance_record,
+                                   put_row, seeds_from, train_or_resume, up_to_date, write_record, write_section)
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "transfer.json"
@@ -37,6 +37,9 @@ AUTHORS = {
     "walker2": {"o2v": (380.3, 407.8), "ppo": (208.4, 72.6), "dac": (266.1, 360.8)},
 }
 WINDOW = 0.1
+# what a row of seeds N.. (--first-seed N) appends to the pair's row of seeds 0..N-1, and must share with it
+TRANSFER_ROWS = RowShape(per_seed=("task1_return", "task2_return"),
+                         same=("device", "num_envs", "steps_per_task", "freeze_embeddings", "max_action_std"))
 
 
 def transfer_config(pair: str, algo: str, args):
@@ -46,7 +49,8 @@ def transfer_config(pair: str, algo: str, args):
     first, second = TRANSFER_PAIRS[pair]
     config = presets.paper(first, algo, args.num_envs)
     return replace(config, transfer_env=second, total_steps=2 * args.steps_per_task, transfer_at=args.steps_per_task,
-                   num_seeds=args.seeds, freeze_embeddings_on_transfer=args.freeze_embeddings,
+                   num_seeds=args.seeds, first_seed=getattr(args, "first_seed", 0),
+                   freeze_embeddings_on_transfer=args.freeze_embeddings,
                    max_action_std=args.max_action_std,
                    # DM Control rewards are in [0, 1] per step, 1000-step episodes without termination.
                    episode_length=1000)
@@ -88,7 +92,9 @@ def run_pair(pair: str, algo: str, args) -> dict:
 
     config = transfer_config(pair, algo, args)
     tag = variant(args.freeze_embeddings, args.max_action_std)
-    out = Path(args.runs_dir) / f"{pair}-{algo}{tag.replace('+', '-')}"
+    # seeds 3-4 never resume the checkpoint of seeds 0-2
+    first = f"-first_seed={config.first_seed}" if config.first_seed else ""
+    out = Path(args.runs_dir) / f"{pair}-{algo}{tag.replace('+', '-')}{first}"
     t0 = time.perf_counter()
     summary, records = train_or_resume(config, out)
     switch = summary["transfer"]["switch_step"]
@@ -98,6 +104,7 @@ def run_pair(pair: str, algo: str, args) -> dict:
         "pair": pair, "algo": algo, "task1_env": config.env, "task2_env": config.transfer_env,
         "freeze_embeddings": args.freeze_embeddings, "max_action_std": args.max_action_std,
         "seeds": args.seeds, "num_envs": config.num_envs, "steps_per_task": switch,
+        **({"first_seed": config.first_seed} if config.first_seed else {}),
         "device": jax.devices()[0].device_kind,
         "task1_return": final_returns(task1, switch, WINDOW),
         "task2_return": final_returns(task2, config.steps_total - switch, WINDOW),
@@ -107,6 +114,14 @@ def run_pair(pair: str, algo: str, args) -> dict:
         "resumed_from_step": summary["resumed_from_step"], "train_wall_s": summary["wall_time_s"],
         **init_record(config), **config_record(config), **provenance_record(summary),
     }
+
+
+def merge(record: dict, side: dict) -> None:
+    """Add a side file's pairs to `record` under `row_key`'s keys, replacing rows of the same key;
+    a row of seeds N.. (`--first-seed N`) extends the row of seeds 0..N-1 instead (ValueError if
+    there is none to extend)."""
+    for key, row in rekeyed(side.get("pairs", {})).items():
+        put_row(record["pairs"], key, row, shape=TRANSFER_ROWS)
 
 
 def summarize(pairs: dict) -> dict:
@@ -179,6 +194,9 @@ def main(argv=None) -> int:
     p.add_argument("--pairs", nargs="+", default=list(TRANSFER_PAIRS))
     p.add_argument("--algos", nargs="+", default=["o2v", "ppo", "dac"])
     p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--first-seed", type=int, default=0, metavar="N",
+                   help="train seeds N..N+SEEDS-1 (e.g. --first-seed 3 --seeds 2): the row extends the pair's "
+                        "row of N seeds, in --out or on --merge")
     p.add_argument("--steps-per-task", type=int, default=1_000_000)
     p.add_argument("--num-envs", type=int, default=None, help="envs per seed (default: 256 on a GPU, 64 on a CPU)")
     p.add_argument("--freeze-embeddings", action="store_true")
@@ -194,14 +212,16 @@ def main(argv=None) -> int:
     if bad:
         print(f"error: unknown pair(s) {bad}; valid: {', '.join(TRANSFER_PAIRS)}", file=sys.stderr)
         return 2
+    from o2v_jax.xla_setup import serialise_cpu_lapack_for
+
+    # both tasks of every pair share one process, hence one XLA setting, fixed before JAX starts
+    serialise_cpu_lapack_for(env for pair in args.pairs for env in TRANSFER_PAIRS[pair])
     out = Path(args.out)
     record = json.loads(out.read_text()) if out.exists() else {"pairs": {}}
     record["pairs"] = rekeyed(record["pairs"])
     if args.merge:
-        side = {"pairs": {}}
-        if not merge_files(side, args.merge):
+        if not merge_files(record, args.merge, merge_one=merge):
             return 2
-        record["pairs"].update(rekeyed(side["pairs"]))
         save(record, out)
     elif not args.report:
         import jax
@@ -215,13 +235,28 @@ def main(argv=None) -> int:
         from o2v_jax.run import NonFiniteError, RunInterrupted
 
         device = jax.devices()[0].device_kind
+
+        def key_of(pair, algo):
+            config = transfer_config(pair, algo, args)
+            tag = variant(args.freeze_embeddings, args.max_action_std, init_record(config).get("o2v_init"))
+            return config, row_key(pair, algo, tag, device)
+
+        if args.first_seed:
+            # a row that --first-seed cannot extend is an error now, not after the training
+            keys = [key_of(pair, algo)[1] for pair in args.pairs for algo in args.algos]
+            short = [k for k in keys if extends(record["pairs"].get(k), args.first_seed, alone_ok=True)
+                     and not_extendable(k, record["pairs"][k], args.first_seed)]
+            if short:
+                print(f"error: --first-seed {args.first_seed} extends a row of {args.first_seed} seeds; "
+                      + ", ".join(f"{k} has {record['pairs'][k]['seeds']}{seeds_from(record['pairs'][k])}"
+                                  for k in short), file=sys.stderr)
+                return 2
         for pair in args.pairs:
             for algo in args.algos:
-                config = transfer_config(pair, algo, args)
-                tag = variant(args.freeze_embeddings, args.max_action_std, init_record(config).get("o2v_init"))
-                key = row_key(pair, algo, tag, device)
+                config, key = key_of(pair, algo)
                 old = record["pairs"].get(key)
-                if up_to_date(old, config, device):
+                # a row of seeds N.. answers only a call for seeds N.., never the row of 0..N-1 it extends
+                if old is not None and old.get("first_seed", 0) == args.first_seed and up_to_date(old, config, device):
                     print(f"{key}: already in {out}, skipped", flush=True)
                     continue
                 try:
@@ -230,7 +265,7 @@ def main(argv=None) -> int:
                     return cut_off(key, err)
                 except NonFiniteError as err:
                     return failed(key, err)
-                record["pairs"][key] = r
+                put_row(record["pairs"], key, r, alone_ok=True, shape=TRANSFER_ROWS)
                 save(record, out)
                 s1, s2 = mean_se(r["task1_return"]), mean_se(r["task2_return"])
                 print(f"{key}: task 1 {fmt(s1['mean'])} -> task 2 {fmt(s2['mean'])} ({r['wall_s']:.0f}s)", flush=True)

@@ -113,3 +113,13 @@ def test_concurrent_batched_choleskys_finish_with_the_flag():
     result = _run(CONCURRENT_CHOLESKY, timeout=240)
     assert result.returncode == 0, result.stderr[-2000:]
     assert "finished" in result.stdout
+
+
+@pytest.mark.parametrize("script, argv", [("mujoco_1m", "'--tasks', 'hopper'"), ("transfer", "'--pairs', 'fish'")])
+def test_experiment_scripts_set_it_before_jax_starts(script, argv):
+    """Each script trains its tasks in one process: the flag must be set before the first compile (the
+    transfer script ran fish and walker without it until session 43)."""
+    show = (f"import os; from experiments.{script} import main; "
+            f"rc = main([{argv}, '--algos', 'ppo', '--num-envs', '100', '--out', '/nonexistent/r.json']); "
+            "print(rc, os.environ.get('XLA_FLAGS', ''))")
+    assert _run(show, 120, "").stdout.split() == ["2", OFF]

@@ -606,3 +606,65 @@ def test_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_path, monke
     main.write_text(json.dumps({"pairs": {"hopper/ppo": dict(early, first_seed=1)}, "param_counts": {}}))
     assert mujoco_1m.main(argv + ["--first-seed", "2", "--seeds", "2"]) == 2
     assert "hopper/ppo has 2 from seed 1" in capsys.readouterr().err
+
+
+def test_transfer_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_path, monkeypatch, capsys):
+    """transfer.py's `--first-seed N` as mujoco_1m's: its own run directory, a row that joins the
+    pair's row of seeds 0..N-1 (both tasks' per-seed returns and curves) in --out or on --merge, and
+    a row it cannot extend refused with nothing changed (before any training in a training call)."""
+    import argparse
+
+    from experiments import transfer
+
+    dirs = []
+
+    def fake_train(config, out):
+        dirs.append(out.name)
+        seeds = range(config.first_seed, config.first_seed + config.num_seeds)
+        at = config.transfer_at
+        return ({"transfer": {"switch_step": at}, "resumed_from_step": 0, "wall_time_s": 3.0, "sps_train": 1.0,
+                 "host": {"cpu": f"CPU {config.first_seed}"}},
+                [_rec(at, [float(s) for s in seeds], [1] * config.num_seeds),
+                 _rec(2 * at, [10.0 * s for s in seeds], [1] * config.num_seeds)])
+
+    monkeypatch.setattr(transfer, "train_or_resume", fake_train)
+
+    def row(first_seed, **changes):
+        args = argparse.Namespace(num_envs=64, seeds=2, first_seed=first_seed, steps_per_task=65536,
+                                  freeze_embeddings=False, max_action_std=changes.pop("max_action_std", 0.0),
+                                  runs_dir=str(tmp_path))
+        return json.loads(json.dumps(dict(transfer.run_pair("fish", "ppo", args), **changes)))
+
+    early, late = row(0), row(2)
+    assert dirs == ["fish-ppo", "fish-ppo-first_seed=2"] and late["first_seed"] == 2 and "first_seed" not in early
+    record = {"pairs": {"fish/ppo": early}}
+    transfer.merge(record, {"pairs": {"fish/ppo": late}})
+    both = record["pairs"]["fish/ppo"]
+    assert both["seeds"] == 4 and both["task1_return"] == [0.0, 1.0, 2.0, 3.0]
+    assert both["task2_return"] == [0.0, 10.0, 20.0, 30.0] and len(both["curve"]["return_per_seed"]) == 4
+    assert [(p["first_seed"], p["host"]["cpu"]) for p in both["parts"]] == [(0, "CPU 0"), (2, "CPU 2")]
+    assert transfer.summarize(record["pairs"])["fish"]["ppo"]["n"] == 4
+    for new, message in [(row(3), "have a row of 2 seeds"), (dict(late, num_envs=128), "differ in num_envs"),
+                         (row(2, max_action_std=1.0), "fish/ppo[+]std1: .* have no row")]:  # a capped row is another
+        with pytest.raises(ValueError, match=message):
+            transfer.merge({"pairs": {"fish/ppo": early}}, {"pairs": {"fish/ppo": new}})
+
+    main, side = tmp_path / "t.json", tmp_path / "side.json"
+    main.write_text(json.dumps({"pairs": {"fish/ppo": early}}))
+    side.write_text(json.dumps({"pairs": {"fish/ppo": row(3)}}))
+    assert transfer.main(["--merge", str(side), "--out", str(main)]) == 2
+    assert "nothing merged" in capsys.readouterr().err
+    assert json.loads(main.read_text())["pairs"]["fish/ppo"]["seeds"] == 2
+    side.write_text(json.dumps({"pairs": {"fish/ppo": late}}))
+    assert transfer.main(["--merge", str(side), "--out", str(main)]) == 0
+    assert json.loads(main.read_text())["summary"]["fish"]["ppo"]["task2"] == 15.0
+
+    argv = ["--pairs", "fish", "--algos", "ppo", "--num-envs", "64", "--steps-per-task", "65536", "--out", str(main),
+            "--first-seed", "2", "--seeds", "2"]
+    monkeypatch.setattr(transfer, "run_pair", lambda *a: pytest.fail("must not train"))
+    assert transfer.main(argv) == 2  # the row has 4 seeds now
+    assert "extends a row of 2 seeds; fish/ppo has 4" in capsys.readouterr().err
+    monkeypatch.setattr(transfer, "run_pair", lambda pair, algo, args: late if args.first_seed == 2 else pytest.fail())
+    main.write_text(json.dumps({"pairs": {"fish/ppo": early}}))
+    assert transfer.main(argv) == 0  # extends the row in --out
+    assert json.loads(main.read_text())["pairs"]["fish/ppo"]["task1_return"] == [0.0, 1.0, 2.0, 3.0]
