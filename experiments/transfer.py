@@ -6,6 +6,7 @@ task 1, then 1M on task 2 with everything carried over; O2V vs PPO vs DAC, seeds
     python -m experiments.transfer --pairs reacher --max-action-std 1   # action std <= 1
     python -m experiments.transfer --report
     python -m experiments.transfer --merge side.json            # add another run's --out to the results
+    python -m experiments.transfer --pairs fish --first-seed 3 --seeds 2   # seeds 3-4, appended to the 3-seed rows
 
 Each (pair, algo) is one `o2v_jax.run.train` call with `transfer_env` set (the paper protocol of
 `presets.paper`, 2M steps, switch at 1M). Task-k return = the mean training-episode return over
