@@ -451,6 +451,18 @@ def not_extendable(key: str, old: dict | None, first: int) -> str:
     return f"{key}: seeds from {first} on extend a row of {first} seeds; the results have {have}"
 
 
+def first_seed_refused(table: dict, keys, first: int) -> bool:
+    """Whether a call for seeds `first`.. (`--first-seed`) must stop before any training (one error
+    line) because a row of `keys` in `table` is one it cannot extend (put_row's test), this
+    script's or experiments/transfer.py's."""
+    short = [k for k in keys if first and extends(table.get(k), first, alone_ok=True)
+             and not_extendable(k, table[k], first)]
+    if short:
+        print(f"error: --first-seed {first} extends a row of {first} seeds; "
+              + ", ".join(f"{k} has {table[k]['seeds']}{seeds_from(table[k])}" for k in short), file=sys.stderr)
+    return bool(short)
+
+
 def extends(old: dict | None, first: int, alone_ok: bool) -> bool:
     """Whether put_row makes a row of seeds `first`.. extend `old` (extend_row) rather than
     replace it: not for seeds from 0, nor a rerun of the same seeds, nor (alone_ok) where no row is."""
@@ -761,15 +773,8 @@ def main(argv=None) -> int:
 
     device = jax.devices()[0].device_kind
     table = record.setdefault("ablations", {}) if changes else record["pairs"]
-    if args.first_seed:
-        # a row that --first-seed cannot extend is an error now, not after the training (put_row's test)
-        short = [k for k in (pair_key(t, a, changes) for t in args.tasks for a in args.algos)
-                 if extends(table.get(k), args.first_seed, alone_ok=True)
-                 and not_extendable(k, table[k], args.first_seed)]
-        if short:
-            print(f"error: --first-seed {args.first_seed} extends a row of {args.first_seed} seeds; "
-                  + ", ".join(f"{k} has {table[k]['seeds']}{seeds_from(table[k])}" for k in short), file=sys.stderr)
-            return 2
+    if first_seed_refused(table, [pair_key(t, a, changes) for t in args.tasks for a in args.algos], args.first_seed):
+        return 2
     for task in args.tasks:
         for algo in args.algos:
             key = pair_key(task, algo, changes)

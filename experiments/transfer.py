@@ -22,9 +22,9 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from experiments.mujoco_1m import (RowShape, config_record, cut_off, extends, failed, final_returns, fmt, init_record,
-                                   mean_curve, mean_se, merge_files, not_extendable, o2v_init_of, provenance_record,
-                                   put_row, seeds_from, train_or_resume, up_to_date, write_record, write_section)
+from experiments.mujoco_1m import (RowShape, config_record, cut_off, failed, final_returns, first_seed_refused,
+                                   fmt, init_record, mean_curve, mean_se, merge_files, o2v_init_of, provenance_record,
+                                   put_row, train_or_resume, up_to_date, write_record, write_section)
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "transfer.json"
@@ -242,16 +242,10 @@ def main(argv=None) -> int:
             tag = variant(args.freeze_embeddings, args.max_action_std, init_record(config).get("o2v_init"))
             return config, row_key(pair, algo, tag, device)
 
-        if args.first_seed:
-            # a row that --first-seed cannot extend is an error now, not after the training
-            keys = [key_of(pair, algo)[1] for pair in args.pairs for algo in args.algos]
-            short = [k for k in keys if extends(record["pairs"].get(k), args.first_seed, alone_ok=True)
-                     and not_extendable(k, record["pairs"][k], args.first_seed)]
-            if short:
-                print(f"error: --first-seed {args.first_seed} extends a row of {args.first_seed} seeds; "
-                      + ", ".join(f"{k} has {record['pairs'][k]['seeds']}{seeds_from(record['pairs'][k])}"
-                                  for k in short), file=sys.stderr)
-                return 2
+        # a row that --first-seed cannot extend is an error now, not after the training
+        keys = [key_of(pair, algo)[1] for pair in args.pairs for algo in args.algos]
+        if first_seed_refused(record["pairs"], keys, args.first_seed):
+            return 2
         for pair in args.pairs:
             for algo in args.algos:
                 config, key = key_of(pair, algo)
