@@ -485,8 +485,10 @@ MUJOCO_ROWS = RowShape(per_seed=("final_return", "eval_return", "steps_to_90pct"
 def extend_row(old: dict | None, new: dict, key: str | None = None, shape: RowShape = MUJOCO_ROWS) -> dict:
     """The row of seeds 0..N-1 with a row of seeds N.. (`--first-seed N`) appended: per-seed
     lists and curves concatenated, wall times summed, each part's own device, timings, versions
-    and host under `parts`. ValueError unless `old` has exactly N seeds of the same task, algo,
-    device, envs, steps, log points and config (for rows without a config, the same O2V init)."""
+    and host under `parts`; `shape` names the per-seed lists and the fields both must share (this
+    script's: device, envs, steps, ablation changes; transfer.py's TRANSFER_ROWS). ValueError unless
+    `old` has exactly N seeds and agrees on those fields, the log points and the config (for rows
+    without a config, the same O2V init). `key` names the row in errors (default: its pair_key)."""
     from o2v_jax.config import from_dict, to_dict
 
     key = key or pair_key(new["task"], new["algo"], tuple(new.get("set", [])))
