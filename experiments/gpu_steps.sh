@@ -1,5 +1,5 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else orth2.
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else hsu ppo.
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
 # Each step fits one 600 s call with its setup; a 1M-step pair of 10 seeds x 256 envs took 190-360 s
 # on one H100/H200 (halfcheetah O2V 241 s, humanoidstandup O2V 357 s), so a humanoidstandup step is one
@@ -16,8 +16,10 @@ case "$STEP:$DEV" in
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds ${SEEDS:-3} --only ours --out $OUT/brax_parity.json ;;
   # humanoidstandup's O2V row (GPU) predates the orthogonal init; halfcheetah's orthogonal row ran on the CPU (session 40)
-  auto:*|orth2:*) m1m orth2 --tasks humanoidstandup --algos o2v ;;
-  hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppo} ;;   # then hsu dac, hsu ppoc, hsu ahp
+  orth2:*) m1m orth2 --tasks humanoidstandup --algos o2v ;;
+  # auto elsewhere: humanoidstandup PPO, which beside the GPU O2V row gives the default-physics O2V/PPO ratio
+  # (the CPU has it only with the line search capped, session 44)
+  auto:*|hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppo} ;;   # then hsu dac, hsu ppoc, hsu ahp
   # issue 6's Brax-scale rows (one record per device, so H100 only: Brax PPO's ant figures are H100's);
   # seeded from the committed record, whose runs at the same steps are skipped: copy $OUT's file back
   bs:*H100*)
