@@ -215,13 +215,23 @@ def up_to_date(old: dict | None, config, device: str) -> bool:
 
 
 def ablation_base(record: dict, row: dict) -> dict | None:
-    """The protocol row an ablation changed one thing of: the task's row; for an ablation that
-    also names an O2V init (`... o2v_init=lecun_normal`: run before the orthogonal default) the
-    row of that init alone, itself an ablation. A pure init ablation's base is the protocol row."""
-    changes = row.get("set", [])
+    """The row an ablation changed one thing of. For one that also names an O2V init
+    (`... o2v_init=lecun_normal`: run before the orthogonal default), the row of that init alone,
+    itself an ablation, where there is one; else an ablation with one change fewer (so
+    `... solver_ls_iterations=8 unroll_length=32` sits beside `... solver_ls_iterations=8`);
+    else the task's protocol row (None where neither exists)."""
+    changes = sorted(row.get("set", []))
+    ablations = record.get("ablations", {})
     inits = init_changes(changes)
     if inits and len(changes) > len(inits):
-        return record.get("ablations", {}).get(pair_key(row["task"], row["algo"], tuple(inits)))
+        by_init = ablations.get(pair_key(row["task"], row["algo"], tuple(inits)))
+        if by_init is not None:
+            return by_init
+    if len(changes) > 1:
+        for dropped in changes:
+            fewer = ablations.get(pair_key(row["task"], row["algo"], tuple(c for c in changes if c != dropped)))
+            if fewer is not None:
+                return fewer
     return record["pairs"].get(pair_key(row["task"], row["algo"]))
 
 
@@ -633,9 +643,10 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
             lines.append(f"| {task} | " + " | ".join(f"{c.get(a, 0):,}" for a in ALGOS) + f" | {fmt(ratio, 3)} |")
     ablations = record.get("ablations", {})
     if ablations:
-        lines += ["", "Ablations (`--set FIELD=VALUE`: the protocol with one config change), beside the protocol's row "
-                  "(for one that also names an `o2v_init`, the row of that init, which it changed one thing of):",
-                  "", "| ablation | final return | eval | protocol row | device |", "|---|---|---|---|---|"]
+        lines += ["", "Ablations (`--set FIELD=VALUE`: the protocol with config changes), each beside the row it changed "
+                  "one thing of: for one that also names an `o2v_init`, the row of that init; else an ablation with one "
+                  "change fewer; else the protocol's row:",
+                  "", "| ablation | final return | eval | row it changed | device |", "|---|---|---|---|---|"]
         for key, r in ablations.items():
             s, base_row = mean_se(r["final_return"]), ablation_base(record, r)
             base = None if base_row is None else mean_se(base_row["final_return"])

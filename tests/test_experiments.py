@@ -668,3 +668,25 @@ def test_transfer_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_pa
     main.write_text(json.dumps({"pairs": {"fish/ppo": early}}))
     assert transfer.main(argv) == 0  # extends the row in --out
     assert json.loads(main.read_text())["pairs"]["fish/ppo"]["task1_return"] == [0.0, 1.0, 2.0, 3.0]
+
+
+def test_ablation_base_is_the_row_it_changed_one_thing_of():
+    from experiments.mujoco_1m import ablation_base
+
+    def row(*changes):
+        return {"task": "t", "algo": "o2v", "set": list(changes), "final_return": [float(len(changes))]}
+
+    capped, lecun = row("ls=8"), row("o2v_init=lecun_normal")
+    record = {"pairs": {"t/o2v": row()}, "ablations": {"t/o2v ls=8": capped}}
+    # no init-only row and no one-change-fewer row: the protocol row
+    assert ablation_base(record, row("dropout=0.2")) is record["pairs"]["t/o2v"]
+    # no init-only row, so the capped row the init changed
+    assert ablation_base(record, row("o2v_init=lecun_normal", "ls=8")) is capped
+    # a shape change on top of the cap sits beside the cap, whatever order --set gave
+    assert ablation_base(record, row("unroll_length=32", "ls=8")) is capped
+    # the init-only row wins where it exists (rows run before the orthogonal default)
+    record["ablations"]["t/o2v o2v_init=lecun_normal"] = lecun
+    assert ablation_base(record, row("ls=8", "o2v_init=lecun_normal")) is lecun
+    # a pure init ablation's base stays the protocol row
+    assert ablation_base(record, lecun) is record["pairs"]["t/o2v"]
+    assert ablation_base({"pairs": {}}, row("x=1")) is None
