@@ -152,6 +152,49 @@ def pair_key(task: str, algo: str, changes: tuple[str, ...] = ()) -> str:
     return " ".join((f"{task}/{algo}",) + tuple(sorted(changes)))
 
 
+def protocol_envs(device: str) -> int:
+    """The protocol's envs per seed on `device` (a row's `device`): a CPU pays per env, an
+    accelerator per sequential step."""
+    return PROTOCOL["num_envs_cpu"] if device.lower() == "cpu" else PROTOCOL["num_envs_gpu"]
+
+
+def shape_changes(num_envs: int | None, device: str) -> tuple[str, ...]:
+    """A run's envs per seed as a change of the protocol ('num_envs=256') where it is not the
+    protocol's on its device, so a CPU row at the GPU's 256 x 32 split sits beside the 64 x 128
+    row as an ablation, never in its place; () where it is, or unknown (the oldest rows)."""
+    return () if num_envs is None or num_envs == protocol_envs(device) else (f"num_envs={num_envs}",)
+
+
+def row_changes(row: dict, key: str | None = None) -> tuple[str, ...]:
+    """What a stored row changed of the protocol, sorted: its `--set` changes (the oldest rows
+    name them only in their `key`) and its `shape_changes`."""
+    named = row.get("set") or [c for c in (key or "").split(" ")[1:] if not c.startswith("num_envs=")]
+    return tuple(sorted(set(named) | set(shape_changes(row.get("num_envs"), row.get("device", "")))))
+
+
+def row_key(row: dict, key: str | None = None) -> str:
+    """The key a stored row belongs under: `pair_key` of its task, algo and `row_changes`."""
+    return pair_key(row["task"], row["algo"], row_changes(row, key))
+
+
+def keyed(record: dict) -> dict:
+    """`record` with each row under its `row_key`: in `pairs` if it changes nothing of the
+    protocol, else in `ablations`. Files written before session 49 left a row's envs per seed
+    out of its key, so a CPU row of 256 envs took the 64-env row's. ValueError where two rows
+    would share a key (nothing is dropped)."""
+    tables = {"pairs": {}, "ablations": {}}
+    for name in tables:
+        for key, row in record.get(name, {}).items():
+            changes = row_changes(row, key)
+            new_key, table = pair_key(row["task"], row["algo"], changes), tables["ablations" if changes else "pairs"]
+            if new_key in table:
+                raise ValueError(f"{name}[{key!r}] and another row both belong under {new_key!r}")
+            table[new_key] = row
+    if not tables["ablations"] and "ablations" not in record:
+        del tables["ablations"]
+    return {**record, **tables}
+
+
 def init_changes(changes) -> list[str]:
     """The `o2v_init=...` entries of an ablation's changes."""
     return [c for c in changes if c.startswith("o2v_init=")]
@@ -218,9 +261,9 @@ def ablation_base(record: dict, row: dict) -> dict | None:
     """The row an ablation changed one thing of. For one that also names an O2V init
     (`... o2v_init=lecun_normal`: run before the orthogonal default), the row of that init alone,
     itself an ablation, where there is one; else an ablation with one change fewer (so
-    `... solver_ls_iterations=8 unroll_length=32` sits beside `... solver_ls_iterations=8`);
+    `... num_envs=256 solver_ls_iterations=8` sits beside `... solver_ls_iterations=8`);
     else the task's protocol row (None where neither exists)."""
-    changes = sorted(row.get("set", []))
+    changes = list(row_changes(row))
     ablations = record.get("ablations", {})
     inits = init_changes(changes)
     if inits and len(changes) > len(inits):
@@ -245,7 +288,7 @@ def promote(record: dict, change: str) -> list[str]:
     if field != "o2v_init":
         raise ValueError(f"--promote knows only o2v_init=VALUE (the one field rows record), got {change!r}")
     ablations, done = record.setdefault("ablations", {}), []
-    for key in [k for k, r in ablations.items() if r.get("set") == [change]]:
+    for key in [k for k, r in ablations.items() if row_changes(r, k) == (change,)]:
         row = ablations.pop(key)
         protocol_key = pair_key(row["task"], row["algo"])
         old = record["pairs"].get(protocol_key)
@@ -257,15 +300,17 @@ def promote(record: dict, change: str) -> list[str]:
         done.append(row["task"])
     for key in list(ablations):
         row = ablations[key]
-        changes = row.get("set") or key.split(" ")[1:]  # the oldest rows name their changes only in the key
-        init = o2v_init_of(dict(row, set=changes))
-        if init is None or init == value or init_changes(changes):
+        # the oldest rows name their changes only in the key; a row's envs per seed is no `--set`
+        named = row.get("set") or [c for c in key.split(" ")[1:] if not c.startswith("num_envs=")]
+        init = o2v_init_of(dict(row, set=named))
+        if init is None or init == value or init_changes(named):
             continue
-        changes = tuple(sorted(changes + [f"o2v_init={init}"]))
-        new_key = pair_key(row["task"], row["algo"], changes)
+        moved = dict(row, set=sorted(named + [f"o2v_init={init}"]), o2v_init=init)
+        new_key = row_key(moved)
         if new_key in ablations:
             raise ValueError(f"--promote would overwrite the ablation {new_key!r} with {key!r}; nothing written")
-        ablations[new_key] = dict(ablations.pop(key), set=list(changes), o2v_init=init)
+        del ablations[key]
+        ablations[new_key] = moved
     return done
 
 
@@ -285,8 +330,10 @@ def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
     from o2v_jax.evaluate import evaluate
 
     config = pair_config(task, algo, args)
-    # seeds 5-9 never resume the checkpoint of seeds 0-4
-    out = run_dir(runs_dir, task, algo, tuple(args.set) + ((f"first_seed={config.first_seed}",) if config.first_seed else ()))
+    device = jax.devices()[0].device_kind
+    # seeds 5-9 never resume the checkpoint of seeds 0-4, nor 256 envs one of 64
+    out = run_dir(runs_dir, task, algo, tuple(args.set) + shape_changes(config.num_envs, device)
+                  + ((f"first_seed={config.first_seed}",) if config.first_seed else ()))
     t0 = time.perf_counter()
     summary, records = train_or_resume(config, out)
     finals = final_returns(records, config.steps_total, PROTOCOL["final_window"])
@@ -299,7 +346,7 @@ def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
         to90.append(None if not valid or finals[s] is None else steps_to_fraction(steps, curve, finals[s], valid[0]))
     return {
         "task": task, "algo": algo, "seeds": args.seeds, "steps": config.steps_total, "num_envs": config.num_envs,
-        "unroll_length": config.unroll_length, "device": jax.devices()[0].device_kind,
+        "unroll_length": config.unroll_length, "device": device,
         "final_return": finals, "eval_return": ev["mean_return_per_seed"], "steps_to_90pct": to90,
         "curve": {"step": steps, "return_per_seed": per_seed_curves},
         "params": count_params(config), "wall_s": round(time.perf_counter() - t0, 1),
@@ -396,7 +443,7 @@ def summarize(pairs: dict) -> dict:
 
 def load(path: Path) -> dict:
     if path.exists():
-        return json.loads(path.read_text())
+        return keyed(json.loads(path.read_text()))
     return {"protocol": PROTOCOL, "pairs": {}, "param_counts": {}}
 
 
@@ -407,7 +454,7 @@ def protocol_num_envs(requested: int | None) -> int | None:
     import jax
 
     if requested is None:
-        requested = PROTOCOL["num_envs_cpu"] if jax.default_backend() == "cpu" else PROTOCOL["num_envs_gpu"]
+        requested = protocol_envs(jax.default_backend())
     if requested < 1 or 8192 % requested:
         print(f"error: --num-envs must divide 8192 (the paper's samples per update), got {requested}",
               file=sys.stderr)
@@ -501,7 +548,7 @@ def extend_row(old: dict | None, new: dict, key: str | None = None, shape: RowSh
     without a config, the same O2V init). `key` names the row in errors (default: its pair_key)."""
     from o2v_jax.config import from_dict, to_dict
 
-    key = key or pair_key(new["task"], new["algo"], tuple(new.get("set", [])))
+    key = key or row_key(new)
     first = new["first_seed"]
     why = not_extendable(key, old, first)
     if why:
@@ -549,7 +596,7 @@ def merge(record: dict, side: dict) -> None:
     `record`, replacing pairs and ablations of the same key (a row of seeds N.. from
     `--first-seed N` extends its row instead), and its parameter counts (mujoco_1m's files).
     ValueError, with `record` unchanged, if a row of seeds N.. has no row of N seeds to extend."""
-    tables = {}
+    tables, side = {}, keyed(side)
     for name in ("pairs", "ablations"):
         if side.get(name):
             tables[name] = dict(record.get(name, {}))
@@ -643,7 +690,8 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
             lines.append(f"| {task} | " + " | ".join(f"{c.get(a, 0):,}" for a in ALGOS) + f" | {fmt(ratio, 3)} |")
     ablations = record.get("ablations", {})
     if ablations:
-        lines += ["", "Ablations (`--set FIELD=VALUE`: the protocol with config changes), each beside the row it changed "
+        lines += ["", "Ablations (`--set FIELD=VALUE`: the protocol with config changes; `num_envs=N`: a `--num-envs` "
+                  "other than the device's protocol, 64 on a CPU and 256 on a GPU), each beside the row it changed "
                   "one thing of: for one that also names an `o2v_init`, the row of that init; else an ablation with one "
                   "change fewer; else the protocol's row:",
                   "", "| ablation | final return | eval | row it changed | device |", "|---|---|---|---|---|"]
@@ -692,7 +740,9 @@ def main(argv=None) -> int:
     p.add_argument("--first-seed", type=int, default=0, metavar="N",
                    help="train seeds N..N+SEEDS-1 (e.g. --first-seed 5 --seeds 5 for a five-seed row): the row "
                         "extends the pair's row of N seeds, in --out or on --merge")
-    p.add_argument("--num-envs", type=int, default=None, help="envs per seed (default: 256 on a GPU, 64 on a CPU)")
+    p.add_argument("--num-envs", type=int, default=None,
+                   help="envs per seed, each taking 8192/N steps per update (default, the protocol: 256 on a GPU, "
+                        "64 on a CPU); another N is an ablation, kept under `ablations` as `num_envs=N`")
     p.add_argument("--eval-episodes", type=int, default=PROTOCOL["eval_episodes"])
     p.add_argument("--out", default=str(RESULTS))
     p.add_argument("--runs-dir", default="runs/mujoco_1m")
@@ -727,19 +777,29 @@ def main(argv=None) -> int:
         print(f"error: unknown task/algo {bad}; tasks: {', '.join(ENV_NAMES)}; algos: {', '.join(AGENT_NAMES)}",
               file=sys.stderr)
         return 2
+    try:
+        record = load(Path(args.out))
+    except ValueError as err:
+        print(f"error: {args.out}: {err}", file=sys.stderr)
+        return 2
     if args.todo:
-        print_todo(todo(load(Path(args.out)), args.tasks, args.algos, args.seeds, args.steps), args.seeds)
+        print_todo(todo(record, args.tasks, args.algos, args.seeds, args.steps), args.seeds)
         return 0
     import jax
 
+    if any(item.partition("=")[0].strip() == "num_envs" for item in args.set):
+        print("error: give envs per seed with --num-envs N, which keeps the paper's 8192 samples per update "
+              "(N envs x 8192/N steps), not --set num_envs", file=sys.stderr)
+        return 2
     args.num_envs = protocol_num_envs(args.num_envs)
     if args.num_envs is None:
         return 2
     if not configs_valid(pair_config(task, algo, args) for task in args.tasks for algo in args.algos):
         return 2
-    changes = tuple(args.set)
+    device = jax.devices()[0].device_kind
+    # a --num-envs other than this device's protocol is an ablation, keyed apart from the protocol's row
+    changes = tuple(args.set) + shape_changes(args.num_envs, device)
     out = Path(args.out)
-    record = load(out)
     readme, plots = HERE / "README.md", HERE / "results"
     if out.resolve() != RESULTS.resolve():  # a side run (another --out) leaves the committed report alone
         readme, plots = out.with_suffix(".md"), out.parent
@@ -784,7 +844,6 @@ def main(argv=None) -> int:
         return 0
     from o2v_jax.run import NonFiniteError, RunInterrupted
 
-    device = jax.devices()[0].device_kind
     table = record.setdefault("ablations", {}) if changes else record["pairs"]
     if first_seed_refused(table, [pair_key(t, a, changes) for t in args.tasks for a in args.algos], args.first_seed):
         return 2

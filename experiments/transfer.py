@@ -23,8 +23,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from experiments.mujoco_1m import (RowShape, config_record, cut_off, failed, final_returns, first_seed_refused,
-                                   fmt, init_record, mean_curve, mean_se, merge_files, o2v_init_of, provenance_record,
-                                   put_row, train_or_resume, up_to_date, write_record, write_section)
+                                   fmt, init_record, mean_curve, mean_se, merge_files, o2v_init_of, protocol_envs,
+                                   provenance_record, put_row, train_or_resume, up_to_date, write_record, write_section)
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "transfer.json"
@@ -64,9 +64,16 @@ def variant(freeze_embeddings: bool, max_action_std: float, o2v_init: str | None
             + (f"+std{max_action_std:g}" if max_action_std > 0 else ""))
 
 
+def envs_tag(num_envs: int | None, device: str) -> str:
+    """'+envs256' for a row whose envs per seed is not the protocol's on its device (64 on a CPU,
+    256 on a GPU), so that it sits beside the protocol's row instead of replacing it."""
+    return "" if num_envs is None or num_envs == protocol_envs(device) else f"+envs{num_envs}"
+
+
 def row_variant(row: dict) -> str:
-    """A stored row's `variant`."""
-    return variant(row["freeze_embeddings"], row.get("max_action_std", 0.0), o2v_init_of(row))
+    """A stored row's `variant` and `envs_tag`."""
+    return (variant(row["freeze_embeddings"], row.get("max_action_std", 0.0), o2v_init_of(row))
+            + envs_tag(row.get("num_envs"), row["device"]))
 
 
 def device_tag(device: str) -> str:
@@ -84,15 +91,22 @@ def row_key(pair: str, algo: str, tag: str, device: str) -> str:
 def rekeyed(pairs: dict) -> dict:
     """A results file's rows under the keys `row_key` gives them: files written before the
     device tag keyed GPU rows like CPU ones, and before the orthogonal O2V default (session 21)
-    LeCun O2V rows like the orthogonal ones that now sit beside them."""
-    return {row_key(r["pair"], r["algo"], row_variant(r), r["device"]): r for r in pairs.values()}
+    LeCun O2V rows like the orthogonal ones that now sit beside them, and before session 49 a
+    CPU row of 256 envs like the 64-env one. ValueError where two rows would share a key."""
+    out = {}
+    for key, r in pairs.items():
+        new_key = row_key(r["pair"], r["algo"], row_variant(r), r["device"])
+        if new_key in out:
+            raise ValueError(f"the rows {key!r} and another both belong under {new_key!r}")
+        out[new_key] = r
+    return out
 
 
 def run_pair(pair: str, algo: str, args) -> dict:
     import jax
 
     config = transfer_config(pair, algo, args)
-    tag = variant(args.freeze_embeddings, args.max_action_std)
+    tag = variant(args.freeze_embeddings, args.max_action_std) + envs_tag(config.num_envs, jax.devices()[0].device_kind)
     # seeds 3-4 never resume the checkpoint of seeds 0-2
     first = f"-first_seed={config.first_seed}" if config.first_seed else ""
     out = Path(args.runs_dir) / f"{pair}-{algo}{tag.replace('+', '-')}{first}"
@@ -199,7 +213,9 @@ def main(argv=None) -> int:
                    help="train seeds N..N+SEEDS-1 (e.g. --first-seed 3 --seeds 2): the row extends the pair's "
                         "row of N seeds, in --out or on --merge")
     p.add_argument("--steps-per-task", type=int, default=1_000_000)
-    p.add_argument("--num-envs", type=int, default=None, help="envs per seed (default: 256 on a GPU, 64 on a CPU)")
+    p.add_argument("--num-envs", type=int, default=None,
+                   help="envs per seed (default, the protocol: 256 on a GPU, 64 on a CPU); another N is its own "
+                        "row, tagged +envsN")
     p.add_argument("--freeze-embeddings", action="store_true")
     p.add_argument("--max-action-std", type=float, default=0.0,
                    help="cap on the policy's action std (0: none, the protocol)")
@@ -219,7 +235,11 @@ def main(argv=None) -> int:
     serialise_cpu_lapack_for(env for pair in args.pairs for env in TRANSFER_PAIRS[pair])
     out = Path(args.out)
     record = json.loads(out.read_text()) if out.exists() else {"pairs": {}}
-    record["pairs"] = rekeyed(record["pairs"])
+    try:
+        record["pairs"] = rekeyed(record["pairs"])
+    except ValueError as err:
+        print(f"error: {out}: {err}", file=sys.stderr)
+        return 2
     if args.merge:
         if not merge_files(record, args.merge, merge_one=merge):
             return 2
@@ -239,7 +259,8 @@ def main(argv=None) -> int:
 
         def key_of(pair, algo):
             config = transfer_config(pair, algo, args)
-            tag = variant(args.freeze_embeddings, args.max_action_std, init_record(config).get("o2v_init"))
+            tag = (variant(args.freeze_embeddings, args.max_action_std, init_record(config).get("o2v_init"))
+                   + envs_tag(config.num_envs, device))
             return config, row_key(pair, algo, tag, device)
 
         # a row that --first-seed cannot extend is an error now, not after the training

@@ -644,8 +644,9 @@ def test_transfer_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_pa
     assert both["task2_return"] == [0.0, 10.0, 20.0, 30.0] and len(both["curve"]["return_per_seed"]) == 4
     assert [(p["first_seed"], p["host"]["cpu"]) for p in both["parts"]] == [(0, "CPU 0"), (2, "CPU 2")]
     assert transfer.summarize(record["pairs"])["fish"]["ppo"]["n"] == 4
-    for new, message in [(row(3), "have a row of 2 seeds"), (dict(late, num_envs=128), "differ in num_envs"),
-                         (row(2, max_action_std=1.0), "fish/ppo[+]std1: .* have no row")]:  # a capped row is another
+    # a capped row, or one of other envs per seed, is another row, with none here to extend
+    for new, message in [(row(3), "have a row of 2 seeds"), (dict(late, num_envs=128), "fish/ppo[+]envs128: .* have no row"),
+                         (row(2, max_action_std=1.0), "fish/ppo[+]std1: .* have no row")]:
         with pytest.raises(ValueError, match=message):
             transfer.merge({"pairs": {"fish/ppo": early}}, {"pairs": {"fish/ppo": new}})
 
@@ -690,3 +691,106 @@ def test_ablation_base_is_the_row_it_changed_one_thing_of():
     # a pure init ablation's base stays the protocol row
     assert ablation_base(record, lecun) is record["pairs"]["t/o2v"]
     assert ablation_base({"pairs": {}}, row("x=1")) is None
+
+
+def _fake_training(monkeypatch, module, dirs):
+    """`module.train_or_resume` (mujoco_1m's) records the run directory it is given and returns a
+    one-record run of the config's seeds; eval and parameter counts are stubbed too."""
+    import o2v_jax.evaluate
+
+    def fake_train(config, out):
+        dirs.append(out.name)
+        return ({"resumed_from_step": 0, "wall_time_s": 1.0, "compile_s": 0.5, "sps_train": 1.0},
+                [{"step": config.total_steps, "episode_return_per_seed": [float(config.num_envs)] * config.num_seeds,
+                  "episode_count_per_seed": [1] * config.num_seeds}])
+
+    monkeypatch.setattr(module, "train_or_resume", fake_train)
+    monkeypatch.setattr(o2v_jax.evaluate, "evaluate", lambda run, **k: {"mean_return_per_seed": [0.0, 0.0]})
+    monkeypatch.setattr(module, "count_params", lambda config: 10)
+
+
+def test_a_row_at_other_envs_per_seed_is_an_ablation_beside_the_protocol_row(tmp_path, monkeypatch, capsys):
+    """A CPU call with --num-envs 256 (the GPU's split) neither replaces the CPU protocol's 64-env
+    row nor resumes its run: it is the ablation `num_envs=256`, in its own run directory, and the
+    same call finds it done. On a GPU 256 is the protocol. A file from before the envs were in the
+    key gets its rows moved on load and on --merge, and --promote keeps the envs in the key."""
+    from experiments import mujoco_1m
+
+    assert mujoco_1m.shape_changes(256, "cpu") == ("num_envs=256",) and mujoco_1m.shape_changes(64, "cpu") == ()
+    assert mujoco_1m.shape_changes(256, "NVIDIA H100 80GB HBM3") == ()
+    assert mujoco_1m.shape_changes(64, "NVIDIA H200") == ("num_envs=64",)
+    dirs = []
+    _fake_training(monkeypatch, mujoco_1m, dirs)
+    out = tmp_path / "m.json"
+    argv = ["--tasks", "hopper", "--algos", "ppo", "--seeds", "2", "--out", str(out), "--runs-dir", str(tmp_path / "runs")]
+    assert mujoco_1m.main(argv + ["--num-envs", "64"]) == 0
+    assert mujoco_1m.main(argv + ["--num-envs", "256"]) == 0
+    assert dirs == ["hopper-ppo", "hopper-ppo-num_envs=256"]
+    record = json.loads(out.read_text())
+    assert record["pairs"]["hopper/ppo"]["num_envs"] == 64 and record["pairs"]["hopper/ppo"]["final_return"] == [64.0] * 2
+    wide = record["ablations"]["hopper/ppo num_envs=256"]
+    assert wide["num_envs"] == 256 and wide["unroll_length"] == 32 and "set" not in wide
+    assert record["summary"]["hopper"]["ppo"]["mean"] == 64.0  # the summary holds the protocol's row only
+    capsys.readouterr()
+    assert mujoco_1m.main(argv + ["--num-envs", "256"]) == 0 and len(dirs) == 2
+    assert "hopper/ppo num_envs=256: already in" in capsys.readouterr().out
+    assert mujoco_1m.main(argv + ["--num-envs", "256", "--set", "clip_eps=0.1"]) == 0
+    assert dirs[-1] == "hopper-ppo-clip_eps=0.1-num_envs=256"
+    assert json.loads(out.read_text())["ablations"]["hopper/ppo clip_eps=0.1 num_envs=256"]["set"] == ["clip_eps=0.1"]
+    assert mujoco_1m.main(argv + ["--set", "num_envs=256"]) == 2
+    assert "--num-envs N" in capsys.readouterr().err
+
+    # a file from before session 49: the 256-env CPU row under the protocol's key
+    protocol, old_wide = record["pairs"]["hopper/ppo"], dict(wide)
+    legacy = tmp_path / "legacy.json"
+    legacy.write_text(json.dumps({"pairs": {"hopper/ppo": old_wide}, "param_counts": {}}))
+    loaded = mujoco_1m.load(legacy)
+    assert loaded["pairs"] == {} and loaded["ablations"] == {"hopper/ppo num_envs=256": old_wide}
+    merged = {"pairs": {"hopper/ppo": protocol}, "param_counts": {}}
+    mujoco_1m.merge(merged, json.loads(legacy.read_text()))
+    assert merged["pairs"]["hopper/ppo"] is protocol and merged["ablations"]["hopper/ppo num_envs=256"] == old_wide
+    clash = {"pairs": {"hopper/ppo": old_wide}, "ablations": {"hopper/ppo num_envs=256": old_wide}}
+    with pytest.raises(ValueError, match="both belong under 'hopper/ppo num_envs=256'"):
+        mujoco_1m.keyed(clash)
+    legacy.write_text(json.dumps(clash))
+    assert mujoco_1m.main(["--report", "--out", str(legacy)]) == 2
+    assert "both belong under" in capsys.readouterr().err
+    legacy.write_text('{"pairs": ')  # cut off mid-write
+    assert mujoco_1m.main(["--report", "--out", str(legacy)]) == 2
+    assert "error:" in capsys.readouterr().err
+
+    # --promote: a 256-env row of the new init is no protocol row, and an older ablation keeps its envs
+    o2v = dict(old_wide, algo="o2v", set=["o2v_init=orthogonal"], o2v_init="orthogonal")
+    lecun = dict(old_wide, algo="o2v", set=["dropout=0.2"], o2v_init="lecun_normal")
+    record = {"pairs": {}, "ablations": {"hopper/o2v num_envs=256 o2v_init=orthogonal": o2v,
+                                         "hopper/o2v dropout=0.2 num_envs=256": lecun}}
+    assert mujoco_1m.promote(record, "o2v_init=orthogonal") == []
+    assert record["pairs"] == {}
+    assert sorted(record["ablations"]) == ["hopper/o2v dropout=0.2 num_envs=256 o2v_init=lecun_normal",
+                                           "hopper/o2v num_envs=256 o2v_init=orthogonal"]
+    assert record["ablations"]["hopper/o2v dropout=0.2 num_envs=256 o2v_init=lecun_normal"]["set"] == [
+        "dropout=0.2", "o2v_init=lecun_normal"]
+    # the wide capped row sits beside the capped row
+    capped = dict(protocol, set=["solver_ls_iterations=8"])
+    base = {"pairs": {"hopper/ppo": protocol}, "ablations": {"hopper/ppo solver_ls_iterations=8": capped}}
+    assert mujoco_1m.ablation_base(base, dict(old_wide, set=["solver_ls_iterations=8"])) is capped
+
+
+def test_a_transfer_row_at_other_envs_per_seed_is_its_own_row(tmp_path, capsys):
+    """transfer.py's keys carry `+envsN` where the envs per seed is not the device's protocol,
+    so an older file's 256-env CPU row moves beside the 64-env one; two rows for one key are an
+    error, never a silent loss."""
+    from experiments import transfer
+
+    assert transfer.envs_tag(256, "cpu") == "+envs256" and transfer.envs_tag(64, "cpu") == ""
+    assert transfer.envs_tag(256, "NVIDIA H100 80GB HBM3") == "" and transfer.envs_tag(None, "cpu") == ""
+    row = {"pair": "fish", "algo": "ppo", "freeze_embeddings": False, "device": "cpu", "num_envs": 64}
+    wide, gpu = dict(row, num_envs=256), dict(row, num_envs=256, device="NVIDIA H100 80GB HBM3")
+    assert sorted(transfer.rekeyed({"a": row, "b": wide, "c": gpu})) == ["fish/ppo", "fish/ppo+envs256",
+                                                                          "fish/ppo@gpu"]
+    with pytest.raises(ValueError, match="both belong under 'fish/ppo'"):
+        transfer.rekeyed({"a": row, "b": dict(row)})
+    out = tmp_path / "t.json"
+    out.write_text(json.dumps({"pairs": {"a": row, "b": dict(row)}}))
+    assert transfer.main(["--report", "--out", str(out)]) == 2
+    assert "both belong under" in capsys.readouterr().err
