@@ -245,13 +245,14 @@ def same_config(row: dict, config) -> bool:
 def up_to_date(old: dict | None, config, device: str) -> bool:
     """Whether a stored row (this script's or experiments/transfer.py's) answers this call: same
     device, seed count and envs, the same config (for rows without one, the same O2V head init),
-    and at least the steps; a transfer row must switch task at the same step, since a longer
-    first task is another experiment, not a longer run."""
+    and at least the steps; a transfer row must switch task at the same step (the run's, rounded
+    up to whole chunks; rows record that one), since a longer first task is another experiment,
+    not a longer run."""
     if not old or old["device"] != device or old["seeds"] != config.num_seeds \
             or old.get("num_envs", config.num_envs) != config.num_envs:
         return False
     if "steps_per_task" in old:
-        long_enough = old["steps_per_task"] == config.transfer_at
+        long_enough = old["steps_per_task"] == config.switch_step
     else:
         long_enough = old["steps"] >= config.total_steps
     return long_enough and same_config(old, config)

@@ -193,6 +193,13 @@ class TrainConfig:
         return -(-self.transfer_at // (self.chunk_iterations * self.steps_per_iteration))
 
     @property
+    def switch_step(self) -> int | None:
+        """Transfer runs: the step per seed at which the second task starts (switch_chunk's first)."""
+        if not self.transfer_env:
+            return None
+        return self.switch_chunk * self.chunk_iterations * self.steps_per_iteration
+
+    @property
     def steps_total(self) -> int:
         """Steps a run really takes per seed: total_steps rounded up to whole chunks."""
         return self.num_chunks * self.chunk_iterations * self.steps_per_iteration
