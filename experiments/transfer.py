@@ -5,6 +5,7 @@ task 1, then 1M on task 2 with everything carried over; O2V vs PPO vs DAC, seeds
     python -m experiments.transfer --pairs cheetah --algos o2v --freeze-embeddings
     python -m experiments.transfer --pairs reacher --max-action-std 1   # action std <= 1
     python -m experiments.transfer --report
+    python -m experiments.transfer --todo --device gpu               # what the GPU rows still lack, with commands
     python -m experiments.transfer --merge side.json            # add another run's --out to the results
     python -m experiments.transfer --pairs fish --first-seed 3 --seeds 2   # seeds 3-4, appended to the 3-seed rows
 
@@ -24,7 +25,8 @@ from pathlib import Path
 
 from experiments.mujoco_1m import (RowShape, config_record, cut_off, failed, final_returns, first_seed_refused,
                                    fmt, init_record, mean_curve, mean_se, merge_files, o2v_init_of, protocol_envs,
-                                   provenance_record, put_row, train_or_resume, up_to_date, write_record, write_section)
+                                   provenance_record, put_row, stale_fields, train_or_resume, up_to_date,
+                                   write_record, write_section)
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "transfer.json"
@@ -155,6 +157,54 @@ def save(record: dict, out: Path) -> None:
     write_record(record, out, summarize(record["pairs"]))
 
 
+def todo(record: dict, pairs, algos, seeds: int, steps_per_task: int, device: str) -> list[dict]:
+    """What the protocol still lacks among `device`'s rows ('cpu', or any accelerator: the `@gpu`
+    rows): each (pair, algo) with no protocol row (the device's envs per seed, the protocol's O2V
+    init, no freezing, no std cap), fewer seeds than asked, another switch step, or a config the
+    protocol no longer trains (its differing fields)."""
+    missing = []
+    for pair in pairs:
+        for algo in algos:
+            config = transfer_config(pair, algo, argparse.Namespace(
+                num_envs=protocol_envs(device), seeds=seeds, steps_per_task=steps_per_task,
+                freeze_embeddings=False, max_action_std=0.0))
+            key = row_key(pair, algo, variant(False, 0.0, init_record(config).get("o2v_init")), device)
+            row = record["pairs"].get(key)
+            if row is None:
+                missing.append({"key": key, "pair": pair, "algo": algo, "why": "no row"})
+                continue
+            why = [f"{row['seeds']} of {seeds} seeds"] if row["seeds"] < seeds else []
+            switched_apart = row["steps_per_task"] != config.switch_step
+            if switched_apart:
+                why.append(f"switch at {row['steps_per_task']:,}, not {config.switch_step:,}")
+            # the seed count is judged on its own (a 5-seed row is short, not another config)
+            stale = [f for f in stale_fields(row, replace(config, num_seeds=row["seeds"]))
+                     if f != "transfer_at" or not switched_apart]
+            if stale:
+                why.append("config differs: " + ", ".join(stale))
+            if why:
+                # a row short only of seeds is extended (--first-seed) rather than trained again
+                extend = {"first_seed": row["seeds"]} if why == [f"{row['seeds']} of {seeds} seeds"] else {}
+                missing.append({"key": key, "pair": pair, "algo": algo, "why": "; ".join(why),
+                                "device": row["device"], **extend})
+    return missing
+
+
+def print_todo(missing: list[dict], seeds: int, device: str) -> None:
+    """The missing rows and, per pair, the command that fills them on a machine of that kind."""
+    kind = "CPU" if device.lower() == "cpu" else "GPU"
+    if not missing:
+        print(f"nothing to do: every pair has a {kind} row of the protocol", flush=True)
+        return
+    for m in missing:
+        print(f"{m['key']}: {m['why']}" + (f" (row: {m['device']})" if "device" in m else ""))
+    print(f"\ncommands, on a {kind} (a row short only of seeds gets the rest with --first-seed; --merge appends them):")
+    for pair, first in dict.fromkeys((m["pair"], m.get("first_seed", 0)) for m in missing):
+        algos = " ".join(m["algo"] for m in missing if (m["pair"], m.get("first_seed", 0)) == (pair, first))
+        more = f" --first-seed {first} --seeds {seeds - first}" if first else f" --seeds {seeds}"
+        print(f"  python -m experiments.transfer --pairs {pair} --algos {algos}{more}", flush=True)
+
+
 def report(record: dict) -> str:
     lines = [f"Devices: {record.get('device')}. Return at the end of task 1 -> end of task 2 (mean over seeds, "
              "task 2 +- s.e.; n seeds of that many envs each); authors' numbers beside. `@gpu` rows ran on "
@@ -222,6 +272,11 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=str(RESULTS))
     p.add_argument("--runs-dir", default="runs/transfer")
     p.add_argument("--report", action="store_true", help="only print the table from the JSON")
+    p.add_argument("--todo", action="store_true",
+                   help="list the pairs of --pairs x --algos that have no row of the protocol (or too few seeds) "
+                        "on --device, with the commands that fill them; trains nothing")
+    p.add_argument("--device", choices=("cpu", "gpu"), default=None,
+                   help="with --todo, whose rows to judge: the CPU's or the `@gpu` ones (default: this machine's)")
     p.add_argument("--merge", nargs="+", metavar="FILE", default=None,
                    help="add the pairs of side files (other runs' --out) to --out, then report")
     args = p.parse_args(argv)
@@ -234,12 +289,26 @@ def main(argv=None) -> int:
     # both tasks of every pair share one process, hence one XLA setting, fixed before JAX starts
     serialise_cpu_lapack_for(env for pair in args.pairs for env in TRANSFER_PAIRS[pair])
     out = Path(args.out)
-    record = json.loads(out.read_text()) if out.exists() else {"pairs": {}}
     try:
+        record = json.loads(out.read_text()) if out.exists() else {"pairs": {}}
         record["pairs"] = rekeyed(record["pairs"])
-    except ValueError as err:
+    except ValueError as err:  # a file cut off mid-write, or two rows for one key
         print(f"error: {out}: {err}", file=sys.stderr)
         return 2
+    if args.todo:
+        from o2v_jax.agents import AGENT_NAMES
+
+        unknown = [a for a in args.algos if a not in AGENT_NAMES]
+        if unknown:
+            print(f"error: unknown algo(s) {unknown}; valid: {', '.join(AGENT_NAMES)}", file=sys.stderr)
+            return 2
+        if args.device is None:
+            import jax
+
+            args.device = jax.default_backend()
+        print_todo(todo(record, args.pairs, args.algos, args.seeds, args.steps_per_task, args.device),
+                   args.seeds, args.device)
+        return 0
     if args.merge:
         if not merge_files(record, args.merge, merge_one=merge):
             return 2

@@ -390,9 +390,12 @@ def test_a_transfer_row_is_up_to_date_only_at_the_same_switch_step_envs_and_conf
 
     args = argparse.Namespace(num_envs=64, seeds=5, steps_per_task=10 ** 6, freeze_embeddings=False, max_action_std=0.0)
     config = transfer_config("cartpole", "ppo", args)
+    # the run switches at the first whole chunk (4 iterations x 8192 steps) from 1M: 31 x 32,768
+    assert config.switch_step == 1_015_808
     row = dict(config_record(config), pair="cartpole", algo="ppo", device="cpu", seeds=5, num_envs=64,
-               steps_per_task=10 ** 6)
+               steps_per_task=1_015_808)  # what run_pair records: the run's own switch step
     assert up_to_date(row, config, "cpu")
+    assert not up_to_date(dict(row, steps_per_task=10 ** 6), config, "cpu")  # another switch step
     assert not up_to_date(row, config, "NVIDIA H100")
     assert not up_to_date(dict(row, seeds=10), config, "cpu")
     assert not up_to_date(dict(row, num_envs=128), config, "cpu")
@@ -794,3 +797,46 @@ def test_a_transfer_row_at_other_envs_per_seed_is_its_own_row(tmp_path, capsys):
     out.write_text(json.dumps({"pairs": {"a": row, "b": dict(row)}}))
     assert transfer.main(["--report", "--out", str(out)]) == 2
     assert "both belong under" in capsys.readouterr().err
+
+
+def test_transfer_todo_lists_what_each_device_kind_still_lacks(tmp_path, capsys):
+    """`transfer --todo` judges the CPU rows or the `@gpu` ones: a pair with no protocol row (a
+    `+lecun` O2V row is not one), fewer seeds (extended with --first-seed), or another config or
+    switch step is listed, with one command per pair; a complete row is not."""
+    import argparse
+
+    from experiments import transfer
+    from experiments.mujoco_1m import config_record
+
+    def row(algo, device="cpu", seeds=10, **config_changes):
+        envs = 64 if device == "cpu" else 256
+        config = transfer.transfer_config("fish", algo, argparse.Namespace(
+            num_envs=envs, seeds=seeds, steps_per_task=10 ** 6, freeze_embeddings=False, max_action_std=0.0))
+        config = replace(config, **config_changes)
+        return dict(config_record(config), pair="fish", algo=algo, device=device, seeds=seeds, num_envs=envs,
+                    steps_per_task=config.switch_step, freeze_embeddings=False, max_action_std=0.0,
+                    **({"o2v_init": config.o2v_init} if algo == "o2v" else {}))
+
+    gpu, slower = "NVIDIA H100 80GB HBM3", row("dac")
+    slower["config"]["hparams"]["learning_rate"] /= 2
+    rows = [row("o2v", o2v_init="lecun_normal"), row("ppo", seeds=5), slower,
+            row("ppo", gpu), dict(row("dac", gpu), steps_per_task=2 * 10 ** 6)]
+    record = {"pairs": transfer.rekeyed({str(i): r for i, r in enumerate(rows)})}
+    assert "fish/o2v+lecun" in record["pairs"] and "fish/ppo@gpu" in record["pairs"]
+    cpu = {m["key"]: m for m in transfer.todo(record, ["fish"], ["o2v", "ppo", "dac"], 10, 10 ** 6, "cpu")}
+    assert cpu["fish/o2v"]["why"] == "no row"
+    assert cpu["fish/ppo"]["why"] == "5 of 10 seeds" and cpu["fish/ppo"]["first_seed"] == 5
+    assert cpu["fish/dac"]["why"] == "config differs: hparams.learning_rate" and "first_seed" not in cpu["fish/dac"]
+    on_gpu = {m["key"]: m["why"] for m in transfer.todo(record, ["fish"], ["o2v", "ppo", "dac"], 10, 10 ** 6, "gpu")}
+    assert on_gpu == {"fish/o2v@gpu": "no row", "fish/dac@gpu": "switch at 2,000,000, not 1,015,808"}
+
+    out = tmp_path / "t.json"
+    out.write_text(json.dumps(record))
+    assert transfer.main(["--todo", "--device", "cpu", "--pairs", "fish", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "python -m experiments.transfer --pairs fish --algos o2v dac --seeds 10" in printed
+    assert "python -m experiments.transfer --pairs fish --algos ppo --first-seed 5 --seeds 5" in printed
+    assert transfer.main(["--todo", "--device", "gpu", "--pairs", "fish", "--algos", "ppo", "--out", str(out)]) == 0
+    assert "nothing to do: every pair has a GPU row" in capsys.readouterr().out
+    assert transfer.main(["--todo", "--algos", "a2c", "--out", str(out)]) == 2
+    assert "unknown algo" in capsys.readouterr().err
