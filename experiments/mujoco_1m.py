@@ -387,7 +387,7 @@ def todo(record: dict, tasks, algos, seeds: int, steps: int) -> list[dict]:
         for algo in algos:
             row = record["pairs"].get(pair_key(task, algo))
             if row is None:
-                missing.append({"task": task, "algo": algo, "why": "no row"})
+                missing.append({"key": pair_key(task, algo), "task": task, "algo": algo, "why": "no row"})
                 continue
             # the seed count is judged on its own (a 5-seed row is short, not another config)
             config = pair_config(task, algo, argparse.Namespace(
@@ -403,22 +403,26 @@ def todo(record: dict, tasks, algos, seeds: int, steps: int) -> list[dict]:
             if why:
                 # a row short only of seeds is extended (--first-seed) rather than trained again
                 extend = {"first_seed": row["seeds"]} if why == [f"{row['seeds']} of {seeds} seeds"] else {}
-                missing.append({"task": task, "algo": algo, "why": "; ".join(why), "device": row["device"], **extend})
+                missing.append({"key": pair_key(task, algo), "task": task, "algo": algo, "why": "; ".join(why),
+                                "device": row["device"], **extend})
     return missing
 
 
-def print_todo(missing: list[dict], seeds: int) -> None:
-    """The missing pairs and, per task, the command that fills them (one process per task)."""
+def print_todo(missing: list[dict], seeds: int, command: str = "python -m experiments.mujoco_1m --tasks",
+               group: str = "task", kind: str = "") -> None:
+    """The missing rows (this script's `todo` or experiments/transfer.py's) and, per `group`
+    (task or pair; one process each), the `command` that fills them on a machine of `kind`."""
+    on = f" on a {kind}" if kind else ""
     if not missing:
-        print("nothing to do: every pair has a row of the protocol", flush=True)
+        print(f"nothing to do: every pair has a row of the protocol{on}", flush=True)
         return
     for m in missing:
-        print(f"{m['task']}/{m['algo']}: {m['why']}" + (f" (row: {m['device']})" if "device" in m else ""))
-    print("\ncommands (a row short only of seeds gets the rest with --first-seed; --merge appends them):")
-    for task, first in dict.fromkeys((m["task"], m.get("first_seed", 0)) for m in missing):
-        algos = " ".join(m["algo"] for m in missing if (m["task"], m.get("first_seed", 0)) == (task, first))
+        print(f"{m['key']}: {m['why']}" + (f" (row: {m['device']})" if "device" in m else ""))
+    print(f"\ncommands{on} (a row short only of seeds gets the rest with --first-seed; --merge appends them):")
+    for name, first in dict.fromkeys((m[group], m.get("first_seed", 0)) for m in missing):
+        algos = " ".join(m["algo"] for m in missing if (m[group], m.get("first_seed", 0)) == (name, first))
         more = f" --first-seed {first} --seeds {seeds - first}" if first else f" --seeds {seeds}"
-        print(f"  python -m experiments.mujoco_1m --tasks {task} --algos {algos}{more}", flush=True)
+        print(f"  {command} {name} --algos {algos}{more}", flush=True)
 
 
 def mean_se(values) -> dict:

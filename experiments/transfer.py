@@ -24,9 +24,9 @@ from dataclasses import replace
 from pathlib import Path
 
 from experiments.mujoco_1m import (RowShape, config_record, cut_off, failed, final_returns, first_seed_refused,
-                                   fmt, init_record, mean_curve, mean_se, merge_files, o2v_init_of, protocol_envs,
-                                   provenance_record, put_row, stale_fields, train_or_resume, up_to_date,
-                                   write_record, write_section)
+                                   fmt, init_record, mean_curve, mean_se, merge_files, o2v_init_of, print_todo,
+                                   protocol_envs, provenance_record, put_row, stale_fields, train_or_resume,
+                                   up_to_date, write_record, write_section)
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "transfer.json"
@@ -190,21 +190,6 @@ def todo(record: dict, pairs, algos, seeds: int, steps_per_task: int, device: st
     return missing
 
 
-def print_todo(missing: list[dict], seeds: int, device: str) -> None:
-    """The missing rows and, per pair, the command that fills them on a machine of that kind."""
-    kind = "CPU" if device.lower() == "cpu" else "GPU"
-    if not missing:
-        print(f"nothing to do: every pair has a {kind} row of the protocol", flush=True)
-        return
-    for m in missing:
-        print(f"{m['key']}: {m['why']}" + (f" (row: {m['device']})" if "device" in m else ""))
-    print(f"\ncommands, on a {kind} (a row short only of seeds gets the rest with --first-seed; --merge appends them):")
-    for pair, first in dict.fromkeys((m["pair"], m.get("first_seed", 0)) for m in missing):
-        algos = " ".join(m["algo"] for m in missing if (m["pair"], m.get("first_seed", 0)) == (pair, first))
-        more = f" --first-seed {first} --seeds {seeds - first}" if first else f" --seeds {seeds}"
-        print(f"  python -m experiments.transfer --pairs {pair} --algos {algos}{more}", flush=True)
-
-
 def report(record: dict) -> str:
     lines = [f"Devices: {record.get('device')}. Return at the end of task 1 -> end of task 2 (mean over seeds, "
              "task 2 +- s.e.; n seeds of that many envs each); authors' numbers beside. `@gpu` rows ran on "
@@ -306,8 +291,8 @@ def main(argv=None) -> int:
             import jax
 
             args.device = jax.default_backend()
-        print_todo(todo(record, args.pairs, args.algos, args.seeds, args.steps_per_task, args.device),
-                   args.seeds, args.device)
+        print_todo(todo(record, args.pairs, args.algos, args.seeds, args.steps_per_task, args.device), args.seeds,
+                   "python -m experiments.transfer --pairs", "pair", "CPU" if args.device == "cpu" else "GPU")
         return 0
     if args.merge:
         if not merge_files(record, args.merge, merge_one=merge):

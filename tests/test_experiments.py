@@ -529,7 +529,7 @@ def test_todo_lists_the_pairs_without_a_row_of_the_protocol_and_why(tmp_path, ca
     assert "--tasks hopper --algos dac --first-seed 5 --seeds 5" in printed
     assert "--tasks ant --algos o2v ppo dac --seeds 10" in printed
     assert mujoco_1m.todo({"pairs": {}}, ["hopper"], ["ppo"], 10, 10 ** 6) == [
-        {"task": "hopper", "algo": "ppo", "why": "no row"}]
+        {"key": "hopper/ppo", "task": "hopper", "algo": "ppo", "why": "no row"}]
 
 
 def test_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_path, monkeypatch, capsys):
@@ -837,6 +837,6 @@ def test_transfer_todo_lists_what_each_device_kind_still_lacks(tmp_path, capsys)
     assert "python -m experiments.transfer --pairs fish --algos o2v dac --seeds 10" in printed
     assert "python -m experiments.transfer --pairs fish --algos ppo --first-seed 5 --seeds 5" in printed
     assert transfer.main(["--todo", "--device", "gpu", "--pairs", "fish", "--algos", "ppo", "--out", str(out)]) == 0
-    assert "nothing to do: every pair has a GPU row" in capsys.readouterr().out
+    assert "nothing to do: every pair has a row of the protocol on a GPU" in capsys.readouterr().out
     assert transfer.main(["--todo", "--algos", "a2c", "--out", str(out)]) == 2
     assert "unknown algo" in capsys.readouterr().err
