@@ -165,11 +165,15 @@ def shape_changes(num_envs: int | None, device: str) -> tuple[str, ...]:
     return () if num_envs is None or num_envs == protocol_envs(device) else (f"num_envs={num_envs}",)
 
 
+def set_changes(row: dict, key: str | None = None) -> list[str]:
+    """A stored row's `--set` changes: its `set`, or for the oldest rows, which name them only in
+    their `key`, the key's (a row's envs per seed is no `--set`)."""
+    return list(row.get("set") or [c for c in (key or "").split(" ")[1:] if not c.startswith("num_envs=")])
+
+
 def row_changes(row: dict, key: str | None = None) -> tuple[str, ...]:
-    """What a stored row changed of the protocol, sorted: its `--set` changes (the oldest rows
-    name them only in their `key`) and its `shape_changes`."""
-    named = row.get("set") or [c for c in (key or "").split(" ")[1:] if not c.startswith("num_envs=")]
-    return tuple(sorted(set(named) | set(shape_changes(row.get("num_envs"), row.get("device", "")))))
+    """What a stored row changed of the protocol, sorted: its `set_changes` and its `shape_changes`."""
+    return tuple(sorted(set(set_changes(row, key)) | set(shape_changes(row.get("num_envs"), row.get("device", "")))))
 
 
 def row_key(row: dict, key: str | None = None) -> str:
@@ -301,8 +305,7 @@ def promote(record: dict, change: str) -> list[str]:
         done.append(row["task"])
     for key in list(ablations):
         row = ablations[key]
-        # the oldest rows name their changes only in the key; a row's envs per seed is no `--set`
-        named = row.get("set") or [c for c in key.split(" ")[1:] if not c.startswith("num_envs=")]
+        named = set_changes(row, key)
         init = o2v_init_of(dict(row, set=named))
         if init is None or init == value or init_changes(named):
             continue

@@ -398,7 +398,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, options: RunOptions =
             "jax_version": jax.__version__, "versions": provenance.versions(), "host": provenance.host(),
         }
         if second_trainer is not None:
-            summary["transfer"] = {"task1": config.env, "task2": config.transfer_env, "switch_step": switch_chunk * steps_per_chunk,
+            summary["transfer"] = {"task1": config.env, "task2": config.transfer_env, "switch_step": config.switch_step,
                                    "task1_final_return": None if task1_record is None else task1_record["episode_return"],
                                    "task1_final_return_per_seed": None if task1_record is None
                                    else task1_record["episode_return_per_seed"]}
