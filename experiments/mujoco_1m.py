@@ -283,6 +283,23 @@ def ablation_base(record: dict, row: dict) -> dict | None:
     return record["pairs"].get(pair_key(row["task"], row["algo"]))
 
 
+def retire_other_init(pairs: dict, ablations: dict, key: str, row: dict) -> None:
+    """Before `row` takes the protocol key `key` of `pairs`: where the O2V row there trained with
+    another head init (the LeCun rows from before session 21), move it to `ablations` under that
+    init ('humanoidstandup/o2v o2v_init=lecun_normal'), so that a protocol rerun at the new
+    default, run here or merged from a GPU call, keeps the measured row beside its replacement.
+    ValueError, nothing moved, where a row is already there."""
+    old = pairs.get(key)
+    init = None if old is None else o2v_init_of(old)
+    if init is None or init == o2v_init_of(row):
+        return
+    moved = dict(old, set=[f"o2v_init={init}"], o2v_init=init)
+    moved_key = row_key(moved)
+    if moved_key in ablations:
+        raise ValueError(f"{key}'s {init} row would move to the ablation {moved_key!r}, which holds a row already")
+    ablations[moved_key] = moved
+
+
 def promote(record: dict, change: str) -> list[str]:
     """The protocol's O2V init became `change` ('o2v_init=orthogonal'): each ablation row run with
     it takes the place of its task's protocol row, which moves to the ablations under the init it
@@ -296,12 +313,9 @@ def promote(record: dict, change: str) -> list[str]:
     for key in [k for k, r in ablations.items() if row_changes(r, k) == (change,)]:
         row = ablations.pop(key)
         protocol_key = pair_key(row["task"], row["algo"])
-        old = record["pairs"].get(protocol_key)
-        if old is not None:
-            old_init = o2v_init_of(old)
-            ablations[pair_key(old["task"], old["algo"], (f"o2v_init={old_init}",))] = dict(
-                old, set=[f"o2v_init={old_init}"], o2v_init=old_init)
-        record["pairs"][protocol_key] = dict({k: v for k, v in row.items() if k != "set"}, o2v_init=value)
+        new = dict({k: v for k, v in row.items() if k != "set"}, o2v_init=value)
+        retire_other_init(record["pairs"], ablations, protocol_key, new)
+        record["pairs"][protocol_key] = new
         done.append(row["task"])
     for key in list(ablations):
         row = ablations[key]
@@ -528,6 +542,21 @@ def first_seed_refused(table: dict, keys, first: int) -> bool:
     return bool(short)
 
 
+def retire_refused(record: dict, args) -> bool:
+    """Whether a protocol call must stop before any training (one error line) because a row it
+    would replace, of another O2V init, has nowhere to go (retire_other_init's test), so that
+    no trained row is lost to the error."""
+    try:
+        for task in args.tasks:
+            for algo in args.algos:
+                retire_other_init(record["pairs"], dict(record.get("ablations", {})), pair_key(task, algo),
+                                  {"algo": algo, **init_record(pair_config(task, algo, args))})
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return True
+    return False
+
+
 def extends(old: dict | None, first: int, alone_ok: bool) -> bool:
     """Whether put_row makes a row of seeds `first`.. extend `old` (extend_row) rather than
     replace it: not for seeds from 0, nor a rerun of the same seeds, nor (alone_ok) where no row is."""
@@ -604,13 +633,14 @@ def merge(record: dict, side: dict) -> None:
     `record`, replacing pairs and ablations of the same key (a row of seeds N.. from
     `--first-seed N` extends its row instead), and its parameter counts (mujoco_1m's files).
     ValueError, with `record` unchanged, if a row of seeds N.. has no row of N seeds to extend."""
-    tables, side = {}, keyed(side)
-    for name in ("pairs", "ablations"):
-        if side.get(name):
-            tables[name] = dict(record.get(name, {}))
-            for key, row in side[name].items():
-                put_row(tables[name], key, row)
-    record.update(tables)
+    side = keyed(side)
+    tables = {name: dict(record.get(name, {})) for name in ("pairs", "ablations")}
+    for name in tables:
+        for key, row in side.get(name, {}).items():
+            if name == "pairs":
+                retire_other_init(tables["pairs"], tables["ablations"], key, row)
+            put_row(tables[name], key, row)
+    record.update({name: table for name, table in tables.items() if table or name in record})
     for task, counts in side.get("param_counts", {}).items():
         record.setdefault("param_counts", {}).setdefault(task, {}).update(counts)
 
@@ -855,6 +885,8 @@ def main(argv=None) -> int:
     table = record.setdefault("ablations", {}) if changes else record["pairs"]
     if first_seed_refused(table, [pair_key(t, a, changes) for t in args.tasks for a in args.algos], args.first_seed):
         return 2
+    if not changes and retire_refused(record, args):
+        return 2
     for task in args.tasks:
         for algo in args.algos:
             key = pair_key(task, algo, changes)
@@ -870,6 +902,8 @@ def main(argv=None) -> int:
                 return cut_off(key, err)
             except NonFiniteError as err:
                 return failed(key, err)
+            if not changes:
+                retire_other_init(table, record.setdefault("ablations", {}), key, r)
             put_row(table, key, r, alone_ok=True)
             s = mean_se(r["final_return"])
             print(f"{key}: final {fmt(s['mean'])} ± {fmt(s['se'])} (n={s['n']}), eval "

@@ -840,3 +840,58 @@ def test_transfer_todo_lists_what_each_device_kind_still_lacks(tmp_path, capsys)
     assert "nothing to do: every pair has a row of the protocol on a GPU" in capsys.readouterr().out
     assert transfer.main(["--todo", "--algos", "a2c", "--out", str(out)]) == 2
     assert "unknown algo" in capsys.readouterr().err
+
+
+def test_a_protocol_rerun_at_the_new_init_keeps_the_row_it_replaces_as_an_ablation(tmp_path, monkeypatch, capsys):
+    """An orthogonal O2V row that takes a LeCun protocol row's key, merged from a GPU call or
+    trained here, moves the LeCun row to `task/o2v o2v_init=lecun_normal`, so neither is lost;
+    a row of the same init, or another algo's, just replaces; where that ablation exists already
+    the merge is refused with the file unchanged, and the training call before anything trains."""
+    from experiments import mujoco_1m
+
+    gpu = "NVIDIA H100 80GB HBM3"
+    lecun = _row("humanoidstandup", "o2v", [12.0, 13.0], device=gpu, num_envs=256)  # no o2v_init: before session 21
+    ppo = _row("humanoidstandup", "ppo", [16.0, 17.0], device=gpu, num_envs=256)
+    out, side = tmp_path / "m.json", tmp_path / "side.json"
+    out.write_text(json.dumps({"pairs": {"humanoidstandup/o2v": lecun, "humanoidstandup/ppo": ppo}, "param_counts": {}}))
+    orth = _row("humanoidstandup", "o2v", [20.0, 21.0], device="NVIDIA H200", num_envs=256, o2v_init="orthogonal")
+    new_ppo = _row("humanoidstandup", "ppo", [18.0, 19.0], device="NVIDIA H200", num_envs=256)
+    side.write_text(json.dumps({"pairs": {"humanoidstandup/o2v": orth, "humanoidstandup/ppo": new_ppo}}))
+    assert mujoco_1m.main(["--merge", str(side), "--out", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert record["pairs"] == {"humanoidstandup/o2v": orth, "humanoidstandup/ppo": new_ppo}
+    assert record["ablations"] == {"humanoidstandup/o2v o2v_init=lecun_normal":
+                                   dict(lecun, set=["o2v_init=lecun_normal"], o2v_init="lecun_normal")}
+    assert record["summary"]["humanoidstandup"]["o2v"]["mean"] == 20.5
+    table = (tmp_path / "m.md").read_text()
+    assert "| humanoidstandup/o2v o2v_init=lecun_normal | 12.5 ± 0.5 (2) | 12.5 | 20.5 ± 0.5 (2) | NVIDIA H100 80GB HBM3 |" in table
+    assert "†" not in table.split("Parameters")[0]  # no LeCun row left in the protocol table
+    # the same init again replaces (a rerun), and moves nothing
+    again = dict(orth, final_return=[22.0, 22.0])
+    side.write_text(json.dumps({"pairs": {"humanoidstandup/o2v": again}}))
+    assert mujoco_1m.main(["--merge", str(side), "--out", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert record["pairs"]["humanoidstandup/o2v"] == again and len(record["ablations"]) == 1
+    # a second LeCun row where the LeCun ablation already is: refused, nothing written
+    out.write_text(json.dumps(dict(record, pairs=dict(record["pairs"], **{"humanoidstandup/o2v": lecun}))))
+    before = out.read_text()
+    side.write_text(json.dumps({"pairs": {"humanoidstandup/o2v": orth}}))
+    assert mujoco_1m.main(["--merge", str(side), "--out", str(out)]) == 2
+    assert "holds a row already" in capsys.readouterr().err and out.read_text() == before
+
+    # trained here: a CPU LeCun protocol row is kept when the orthogonal run replaces it
+    dirs = []
+    _fake_training(monkeypatch, mujoco_1m, dirs)
+    cpu = tmp_path / "cpu.json"
+    cpu_lecun = _row("hopper", "o2v", [1.0, 2.0], num_envs=64)
+    cpu.write_text(json.dumps({"pairs": {"hopper/o2v": cpu_lecun}, "param_counts": {}}))
+    argv = ["--tasks", "hopper", "--algos", "o2v", "--seeds", "2", "--out", str(cpu), "--runs-dir", str(tmp_path / "runs")]
+    assert mujoco_1m.main(argv) == 0 and dirs == ["hopper-o2v"]
+    record = json.loads(cpu.read_text())
+    assert record["pairs"]["hopper/o2v"]["o2v_init"] == "orthogonal" and record["pairs"]["hopper/o2v"]["final_return"] == [64.0] * 2
+    assert record["ablations"]["hopper/o2v o2v_init=lecun_normal"]["final_return"] == [1.0, 2.0]
+    # a LeCun protocol row again, its ablation taken: refused before any training
+    cpu.write_text(json.dumps(dict(record, pairs={"hopper/o2v": cpu_lecun})))
+    before = cpu.read_text()
+    assert mujoco_1m.main(argv) == 2 and dirs == ["hopper-o2v"]
+    assert "holds a row already" in capsys.readouterr().err and cpu.read_text() == before
