@@ -267,20 +267,19 @@ def ablation_base(record: dict, row: dict) -> dict | None:
     (`... o2v_init=lecun_normal`: run before the orthogonal default), the row of that init alone,
     itself an ablation, where there is one; else an ablation with one change fewer (so
     `... num_envs=256 solver_ls_iterations=8` sits beside `... solver_ls_iterations=8`);
-    else the task's protocol row (None where neither exists)."""
+    else the task's protocol row (None where neither exists). Of these, the first on the row's
+    own device, where one is: a CPU row beside a CPU row, not the GPU's row of its init."""
     changes = list(row_changes(row))
     ablations = record.get("ablations", {})
-    inits = init_changes(changes)
+    inits, candidates = init_changes(changes), []
     if inits and len(changes) > len(inits):
-        by_init = ablations.get(pair_key(row["task"], row["algo"], tuple(inits)))
-        if by_init is not None:
-            return by_init
+        candidates.append(ablations.get(pair_key(row["task"], row["algo"], tuple(inits))))
     if len(changes) > 1:
-        for dropped in changes:
-            fewer = ablations.get(pair_key(row["task"], row["algo"], tuple(c for c in changes if c != dropped)))
-            if fewer is not None:
-                return fewer
-    return record["pairs"].get(pair_key(row["task"], row["algo"]))
+        candidates += [ablations.get(pair_key(row["task"], row["algo"], tuple(c for c in changes if c != dropped)))
+                       for dropped in changes]
+    candidates = [c for c in candidates + [record["pairs"].get(pair_key(row["task"], row["algo"]))] if c is not None]
+    same_device = [c for c in candidates if c.get("device") == row.get("device")]
+    return (same_device or candidates or [None])[0]
 
 
 def retire_other_init(pairs: dict, ablations: dict, key: str, row: dict) -> None:

@@ -895,3 +895,21 @@ def test_a_protocol_rerun_at_the_new_init_keeps_the_row_it_replaces_as_an_ablati
     before = cpu.read_text()
     assert mujoco_1m.main(argv) == 2 and dirs == ["hopper-o2v"]
     assert "holds a row already" in capsys.readouterr().err and cpu.read_text() == before
+
+
+def test_an_ablation_sits_beside_a_row_of_its_own_device_where_there_is_one():
+    """A CPU ablation of the init and the physics cap sits beside the CPU capped row (one change
+    apart), not the GPU's row of its init (one change apart too, on another device); without a
+    CPU row it falls back to the GPU's."""
+    from experiments.mujoco_1m import ablation_base
+
+    gpu_lecun = _row("humanoidstandup", "o2v", [12.0], device="NVIDIA H100 80GB HBM3", set=["o2v_init=lecun_normal"])
+    capped = _row("humanoidstandup", "o2v", [23.0], set=["solver_ls_iterations=8"])
+    both = _row("humanoidstandup", "o2v", [14.0], set=["o2v_init=lecun_normal", "solver_ls_iterations=8"])
+    record = {"pairs": {"humanoidstandup/o2v": _row("humanoidstandup", "o2v", [20.0], device="NVIDIA H200")},
+              "ablations": {"humanoidstandup/o2v o2v_init=lecun_normal": gpu_lecun,
+                            "humanoidstandup/o2v solver_ls_iterations=8": capped}}
+    assert ablation_base(record, both) is capped
+    del record["ablations"]["humanoidstandup/o2v solver_ls_iterations=8"]
+    assert ablation_base(record, both) is gpu_lecun
+    assert ablation_base(record, gpu_lecun) is record["pairs"]["humanoidstandup/o2v"]
