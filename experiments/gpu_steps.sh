@@ -1,5 +1,5 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else hsu ppo.
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else hsu ppoc.
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
 # Each step fits one 600 s call with its setup; a 1M-step pair of 10 seeds x 256 envs took 190-360 s
 # on one H100/H200 (halfcheetah O2V 241 s, humanoidstandup O2V 357 s), so a humanoidstandup step is one
@@ -15,11 +15,11 @@ case "$STEP:$DEV" in
   auto:*H100*|parity:*)
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds ${SEEDS:-3} --only ours --out $OUT/brax_parity.json ;;
-  # humanoidstandup's O2V row (GPU) predates the orthogonal init; halfcheetah's orthogonal row ran on the CPU (session 40)
+  # humanoidstandup's O2V row at the orthogonal init (done in session 50, H200: 388 s; kept for a rerun)
   orth2:*) m1m orth2 --tasks humanoidstandup --algos o2v ;;
-  # auto elsewhere: humanoidstandup PPO, which beside the GPU O2V row gives the default-physics O2V/PPO ratio
-  # (the CPU has it only with the line search capped, session 44)
-  auto:*|hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppo} ;;   # then hsu dac, hsu ppoc, hsu ahp
+  # auto elsewhere: humanoidstandup's default-physics baselines; o2v, ppo and dac are done (session 50, H200),
+  # ppoc and ahp are left (the CPU has all five only with the line search capped, sessions 44-48)
+  auto:*|hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppoc} ;;   # then hsu ahp
   # issue 6's Brax-scale rows (one record per device, so H100 only: Brax PPO's ant figures are H100's);
   # seeded from the committed record, whose runs at the same steps are skipped: copy $OUT's file back
   bs:*H100*)
@@ -36,7 +36,7 @@ case "$STEP:$DEV" in
     for f in $(find $SP/jaxlib $SP/jax_plugins $SP/jax_cuda* -name '*.so*' 2>/dev/null); do strings $f | grep -oE 'xla_gpu_[a-z0-9_]*(split|gemm|autotun|command_buffer)[a-z0-9_]*'; done | sort -u > $OUT/xla_flags.txt; wc -l $OUT/xla_flags.txt
     timeout 250 python -m benchmarks.throughput --algos o2v --no-brax --out-dir $OUT/default
     XLA_FLAGS=--xla_gpu_enable_triton_gemm=false timeout 250 python -m benchmarks.throughput --algos o2v --no-brax --out-dir $OUT/notriton ;;
-  # issue 3/4: the recompute's next-value bootstraps at Brax's ant size (~2 min)
+  # issue 3/4: the recompute's next-value bootstraps at Brax's ant size (~2 min; session 50, H200: 1.02x)
   rc:*) timeout ${T:-300} python -m benchmarks.recompute_cost --num-envs 4096 | tail -1 > $OUT/recompute_cost.json ;;
   # issue 4: the line-search cap that keeps the physics (4 / 8; 8 / 8 on humanoidstandup), at GPU scale
   phys:*) timeout ${T:-400} python -m benchmarks.physics_cost --envs halfcheetah hopper walker2d --num-envs 4096 --steps 200 \
