@@ -26,7 +26,7 @@ case "$STEP:$DEV" in
     [ -f experiments/results/brax_scale.json ] && cp experiments/results/brax_scale.json $OUT/
     timeout ${T:-560} python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v ppo brax} --out $OUT/brax_scale.json ;;
   bs:*) echo "bs runs on an H100 only (got $DEV)"; exit 2 ;;
-  # `python -m experiments.transfer --todo --device gpu` lists the rows left (session 49: cartpole o2v, then
+  # `python -m experiments.transfer --todo --device gpu` lists the rows left (session 50: cartpole o2v done; left
   # cheetah, fish, walker1, walker2 x o2v ppo dac); 2M-step pairs took 90-170 s (reacher o2v 155 s), so two fit a call:
   # on the still-warm machine `ALGOS=dac bash experiments/gpu_steps.sh tr PAIR` resumes a cut pair from /tmp/truns
   # (reacher dac, session 25: $OUT starts empty, so name only the cut agent); ALGOS picks the agents
