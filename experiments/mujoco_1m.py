@@ -408,19 +408,15 @@ def todo(record: dict, tasks, algos, seeds: int, steps: int) -> list[dict]:
             # the seed count is judged on its own (a 5-seed row is short, not another config)
             config = pair_config(task, algo, argparse.Namespace(
                 num_envs=row.get("num_envs", PROTOCOL["num_envs_cpu"]), seeds=row["seeds"], steps=steps, set=[]))
-            why = []
-            if row["seeds"] < seeds:
-                why.append(f"{row['seeds']} of {seeds} seeds")
+            why = seed_shortfall(row, seeds)
             if row["steps"] < steps:
                 why.append(f"{row['steps']:,} of {steps:,} steps")
             stale = stale_fields(row, config)
             if stale:
                 why.append("config differs: " + ", ".join(stale))
             if why:
-                # a row short only of seeds is extended (--first-seed) rather than trained again
-                extend = {"first_seed": row["seeds"]} if why == [f"{row['seeds']} of {seeds} seeds"] else {}
                 missing.append({"key": pair_key(task, algo), "task": task, "algo": algo, "why": "; ".join(why),
-                                "device": row["device"], **extend})
+                                "device": row["device"], **extension(row, seeds, why)})
     return missing
 
 
@@ -524,9 +520,26 @@ def not_extendable(key: str, old: dict | None, first: int) -> str:
     """Why seeds first.. cannot extend `old` ('' if they can): it must be a row of exactly
     `first` seeds from seed 0. The one test for extend_row and main's check before training."""
     if old is not None and old["seeds"] == first and not old.get("first_seed", 0):
+        if "config" not in old:
+            return (f"{key}: its row of {first} seeds records no config (written before session 22), so seeds "
+                    f"from {first} on cannot be checked to train what it trained; run all the seeds again instead")
         return ""
     have = "no row" if old is None else f"a row of {old['seeds']} seeds{seeds_from(old)}"
     return f"{key}: seeds from {first} on extend a row of {first} seeds; the results have {have}"
+
+
+def seed_shortfall(row: dict, seeds: int) -> list[str]:
+    """What `todo` (this script's or experiments/transfer.py's) says of a row with fewer than
+    `seeds` seeds: the count, and where the row records no config, that it cannot be extended."""
+    if row["seeds"] >= seeds:
+        return []
+    return [f"{row['seeds']} of {seeds} seeds"] + ([] if "config" in row else ["no config recorded to extend"])
+
+
+def extension(row: dict, seeds: int, why: list[str]) -> dict:
+    """`todo`'s {'first_seed': N} for a row whose only lack (`why`) is seeds: its command extends it
+    with --first-seed rather than training it again; {} otherwise."""
+    return {"first_seed": row["seeds"]} if why == [f"{row['seeds']} of {seeds} seeds"] else {}
 
 
 def first_seed_refused(table: dict, keys, first: int) -> bool:
@@ -535,9 +548,8 @@ def first_seed_refused(table: dict, keys, first: int) -> bool:
     script's or experiments/transfer.py's."""
     short = [k for k in keys if first and extends(table.get(k), first, alone_ok=True)
              and not_extendable(k, table[k], first)]
-    if short:
-        print(f"error: --first-seed {first} extends a row of {first} seeds; "
-              + ", ".join(f"{k} has {table[k]['seeds']}{seeds_from(table[k])}" for k in short), file=sys.stderr)
+    for k in short:
+        print(f"error: --first-seed {first}: {not_extendable(k, table[k], first)}", file=sys.stderr)
     return bool(short)
 
 

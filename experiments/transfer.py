@@ -23,10 +23,10 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from experiments.mujoco_1m import (RowShape, config_record, cut_off, failed, final_returns, first_seed_refused,
-                                   fmt, init_record, mean_curve, mean_se, merge_files, o2v_init_of, print_todo,
-                                   protocol_envs, provenance_record, put_row, stale_fields, train_or_resume,
-                                   up_to_date, write_record, write_section)
+from experiments.mujoco_1m import (RowShape, config_record, cut_off, extension, failed, final_returns,
+                                   first_seed_refused, fmt, init_record, mean_curve, mean_se, merge_files,
+                                   o2v_init_of, print_todo, protocol_envs, provenance_record, put_row, seed_shortfall,
+                                   stale_fields, train_or_resume, up_to_date, write_record, write_section)
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "transfer.json"
@@ -173,7 +173,7 @@ def todo(record: dict, pairs, algos, seeds: int, steps_per_task: int, device: st
             if row is None:
                 missing.append({"key": key, "pair": pair, "algo": algo, "why": "no row"})
                 continue
-            why = [f"{row['seeds']} of {seeds} seeds"] if row["seeds"] < seeds else []
+            why = seed_shortfall(row, seeds)
             switched_apart = row["steps_per_task"] != config.switch_step
             if switched_apart:
                 why.append(f"switch at {row['steps_per_task']:,}, not {config.switch_step:,}")
@@ -183,10 +183,8 @@ def todo(record: dict, pairs, algos, seeds: int, steps_per_task: int, device: st
             if stale:
                 why.append("config differs: " + ", ".join(stale))
             if why:
-                # a row short only of seeds is extended (--first-seed) rather than trained again
-                extend = {"first_seed": row["seeds"]} if why == [f"{row['seeds']} of {seeds} seeds"] else {}
                 missing.append({"key": key, "pair": pair, "algo": algo, "why": "; ".join(why),
-                                "device": row["device"], **extend})
+                                "device": row["device"], **extension(row, seeds, why)})
     return missing
 
 

@@ -599,7 +599,7 @@ def test_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_path, monke
     monkeypatch.setattr(mujoco_1m, "run_pair", lambda *a: pytest.fail("must not train"))
     argv = ["--tasks", "hopper", "--algos", "ppo", "--num-envs", "64", "--out", str(main)]
     assert mujoco_1m.main(argv + ["--first-seed", "2", "--seeds", "2"]) == 2  # the row has 4 seeds now
-    assert "extends a row of 2 seeds; hopper/ppo has 4" in capsys.readouterr().err
+    assert "hopper/ppo: seeds from 2 on extend a row of 2 seeds; the results have a row of 4 seeds" in capsys.readouterr().err
     monkeypatch.setattr(mujoco_1m, "run_pair", lambda *a: late if a[2].first_seed == 2 else pytest.fail("seeds 0-1"))
     main.write_text(json.dumps({"pairs": {"hopper/ppo": early}, "param_counts": {}}))
     assert mujoco_1m.main(argv + ["--first-seed", "2", "--seeds", "2"]) == 0  # extends the row in --out
@@ -608,7 +608,7 @@ def test_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_path, monke
     monkeypatch.setattr(mujoco_1m, "run_pair", lambda *a: pytest.fail("must not train"))
     main.write_text(json.dumps({"pairs": {"hopper/ppo": dict(early, first_seed=1)}, "param_counts": {}}))
     assert mujoco_1m.main(argv + ["--first-seed", "2", "--seeds", "2"]) == 2
-    assert "hopper/ppo has 2 from seed 1" in capsys.readouterr().err
+    assert "the results have a row of 2 seeds from seed 1" in capsys.readouterr().err
 
 
 def test_transfer_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_path, monkeypatch, capsys):
@@ -667,7 +667,7 @@ def test_transfer_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_pa
             "--first-seed", "2", "--seeds", "2"]
     monkeypatch.setattr(transfer, "run_pair", lambda *a: pytest.fail("must not train"))
     assert transfer.main(argv) == 2  # the row has 4 seeds now
-    assert "extends a row of 2 seeds; fish/ppo has 4" in capsys.readouterr().err
+    assert "fish/ppo: seeds from 2 on extend a row of 2 seeds; the results have a row of 4 seeds" in capsys.readouterr().err
     monkeypatch.setattr(transfer, "run_pair", lambda pair, algo, args: late if args.first_seed == 2 else pytest.fail())
     main.write_text(json.dumps({"pairs": {"fish/ppo": early}}))
     assert transfer.main(argv) == 0  # extends the row in --out
@@ -913,3 +913,34 @@ def test_an_ablation_sits_beside_a_row_of_its_own_device_where_there_is_one():
     del record["ablations"]["humanoidstandup/o2v solver_ls_iterations=8"]
     assert ablation_base(record, both) is gpu_lecun
     assert ablation_base(record, gpu_lecun) is record["pairs"]["humanoidstandup/o2v"]
+
+
+def test_a_row_without_a_recorded_config_is_rerun_whole_not_extended(tmp_path, capsys):
+    """A 5-seed row from before rows recorded their config (sessions 1-21) cannot be shown to
+    train what seeds 5.. would, so `--todo` lists it for all ten seeds afresh, and `--first-seed 5`
+    is refused before any training, in both scripts."""
+    from experiments import mujoco_1m, transfer
+
+    old = {"pair": "fish", "algo": "ppo", "device": "cpu", "seeds": 5, "num_envs": 64, "steps_per_task": 1015808,
+           "freeze_embeddings": False, "max_action_std": 0.0, "task1_return": [1.0] * 5, "task2_return": [1.0] * 5}
+    record = {"pairs": {"fish/ppo": old}}
+    [m] = transfer.todo(record, ["fish"], ["ppo"], 10, 10 ** 6, "cpu")
+    assert m["why"] == "5 of 10 seeds; no config recorded to extend" and "first_seed" not in m
+    mujoco_1m.print_todo([m], 10, "python -m experiments.transfer --pairs", "pair")
+    assert "--pairs fish --algos ppo --seeds 10" in capsys.readouterr().out
+    assert "records no config" in mujoco_1m.not_extendable("fish/ppo", old, 5)
+    assert mujoco_1m.not_extendable("fish/ppo", dict(old, config={}), 5) == ""
+    out = tmp_path / "t.json"
+    out.write_text(json.dumps(record))
+    argv = ["--pairs", "fish", "--algos", "ppo", "--first-seed", "5", "--seeds", "5", "--out", str(out),
+            "--runs-dir", str(tmp_path / "runs")]
+    assert transfer.main(argv) == 2
+    assert "records no config" in capsys.readouterr().err and json.loads(out.read_text()) == record
+    row = _row("hopper", "ppo", [1.0] * 5)
+    m1m = tmp_path / "m.json"
+    m1m.write_text(json.dumps({"pairs": {"hopper/ppo": row}, "param_counts": {}}))
+    assert mujoco_1m.main(["--tasks", "hopper", "--algos", "ppo", "--first-seed", "5", "--seeds", "5",
+                           "--out", str(m1m), "--runs-dir", str(tmp_path / "runs")]) == 2
+    assert "records no config" in capsys.readouterr().err
+    [m] = mujoco_1m.todo({"pairs": {"hopper/ppo": row}}, ["hopper"], ["ppo"], 10, 10 ** 6)
+    assert m["why"] == "5 of 10 seeds; no config recorded to extend" and "first_seed" not in m
