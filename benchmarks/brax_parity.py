@@ -241,6 +241,7 @@ def write_report(record: dict, out: Path) -> None:
     axes.flat[0].set_title(f"{record['env']} on {record['device']}")
     fig.tight_layout()
     fig.savefig(out.with_suffix(".png"), dpi=120)
+    plt.close(fig)  # pyplot keeps every figure open otherwise; the tests write dozens
 
 
 # Training diagnostics drawn beside the eval returns when the file has them.

@@ -287,6 +287,7 @@ def plot(path: Path) -> None:
     fig.suptitle(rows[0]["device"])
     fig.tight_layout()
     fig.savefig(path.with_suffix(".png"), dpi=110)
+    plt.close(fig)  # pyplot keeps every figure open otherwise; the tests write dozens
 
 
 def main(argv=None) -> int:

@@ -778,6 +778,7 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
     fig.tight_layout()
     plots_dir.mkdir(parents=True, exist_ok=True)
     fig.savefig(plots_dir / "mujoco_1m_curves.png", dpi=100)
+    plt.close(fig)  # pyplot keeps every figure open otherwise; the tests write dozens
 
 
 def main(argv=None) -> int:

@@ -233,6 +233,7 @@ def plot(record: dict, path: Path) -> None:
     axes.flat[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
+    plt.close(fig)  # pyplot keeps every figure open otherwise; the tests write dozens
 
 
 def main(argv=None) -> int:
