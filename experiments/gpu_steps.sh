@@ -1,8 +1,8 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
 # from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else hsu ppoc.
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
-# Each step fits one 600 s call with its setup; a 1M-step pair of 10 seeds x 256 envs took 190-360 s
-# on one H100/H200 (halfcheetah O2V 241 s, humanoidstandup O2V 357 s), so a humanoidstandup step is one
+# Each step fits one 600 s call with its setup; a 1M-step pair of 10 seeds x 256 envs took 190-390 s
+# on one H100/H200 (halfcheetah O2V 241 s, humanoidstandup O2V 357 s and 388 s), so a humanoidstandup step is one
 # pair, and a warm machine (30 s idle) takes the next step without a new start.
 # Results land in $OUT (merge them here with `--merge FILE`).
 source experiments/gpu_env.sh || exit 1

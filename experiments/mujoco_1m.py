@@ -537,9 +537,11 @@ def seed_shortfall(row: dict, seeds: int) -> list[str]:
 
 
 def extension(row: dict, seeds: int, why: list[str]) -> dict:
-    """`todo`'s {'first_seed': N} for a row whose only lack (`why`) is seeds: its command extends it
-    with --first-seed rather than training it again; {} otherwise."""
-    return {"first_seed": row["seeds"]} if why == [f"{row['seeds']} of {seeds} seeds"] else {}
+    """`todo`'s {'first_seed': N} for a row whose only lack (`why`) is seeds, and one that can be
+    extended (seed_shortfall says so in one line): its command extends it with --first-seed
+    rather than training it again; {} otherwise."""
+    shortfall = seed_shortfall(row, seeds)
+    return {"first_seed": row["seeds"]} if len(shortfall) == 1 and why == shortfall else {}
 
 
 def first_seed_refused(table: dict, keys, first: int) -> bool:
