@@ -86,6 +86,29 @@ def final_returns(records: list[dict], total_steps: int, window: float) -> list[
     return out
 
 
+def early_final_step(curve: dict, start: int, steps: int, window: float) -> int | None:
+    """The log step a final return was taken at where that is before its window (the last `window`
+    of the `steps` after `start`), else None. 256 envs' synchronised 1,000-step episodes all end every
+    ~262k steps, so a 1M-step GPU row has none in its last 10% and `final_returns` falls back to the
+    episodes that ended at 786k: such a row compares with another at that step, not with a final
+    return from the window. Over seeds, the earliest of each seed's last log point with an episode."""
+    last = []
+    for returns in curve["return_per_seed"]:
+        ended = [t for t, v in zip(curve["step"], returns) if v is not None and start < t <= start + steps]
+        if ended:
+            last.append(max(ended))
+    if not last or min(last) - start > (1 - window) * steps:
+        return None
+    return int(min(last))
+
+
+def early_of(row: dict) -> dict:
+    """A row's `early_final_step` (None for a row with no curve to tell)."""
+    curve = row.get("curve")
+    steps = row.get("steps", PROTOCOL["steps"])
+    return {"early_final_step": None if curve is None else early_final_step(curve, 0, steps, PROTOCOL["final_window"])}
+
+
 def steps_to_fraction(curve_steps, curve_returns, final: float, first: float, fraction: float = 0.9):
     """First logged step at which the return has covered `fraction` of the way from the first
     logged return to the final return (None if never)."""
@@ -454,6 +477,7 @@ def summarize(pairs: dict) -> dict:
         steps90 = [x for x in r["steps_to_90pct"] if x is not None]
         s["median_steps_to_90pct"] = float(np.median(steps90)) if steps90 else None
         s["params"] = r["params"]
+        s.update(early_of(r))
         summary.setdefault(r["task"], {})[r["algo"]] = s
     return summary
 
@@ -682,6 +706,12 @@ def fmt(x, digits=1):
     return "—" if x is None else f"{x:,.{digits}f}"
 
 
+def early_mark(s: dict) -> str:
+    """' @786k' for a summary entry whose final return was taken before its window, else ''."""
+    step = s.get("early_final_step")
+    return "" if step is None else f" @{step / 1e6:.2f}M" if step >= 1_000_000 else f" @{step // 1000}k"
+
+
 def write_section(readme: Path, name: str, text: str) -> None:
     """Replace what lies between `<!-- RESULTS:name -->` and its end marker in `readme`
     (appending the markers if they are missing)."""
@@ -706,7 +736,8 @@ def mean_curve(curve: dict) -> tuple[np.ndarray, np.ndarray]:
 
 
 def report(record: dict, readme: Path, plots_dir: Path) -> None:
-    summary = record.get("summary", {})
+    # from the rows, as the stored summary of a file written by older code lacks newer fields
+    summary = summarize(record["pairs"])
     lines = [f"Device: {record.get('device')}; {PROTOCOL['steps']:,} steps per seed. Final return = mean "
              "training-episode return over the last 10% of steps, mean ± s.e. over seeds (n).", "",
              "| task | " + " | ".join(ALGOS) + " | O2V/PPO here | O2V/PPO authors | device |",
@@ -720,14 +751,21 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
             s = row.get(algo)
             stored = record["pairs"].get(pair_key(task, algo))
             mark = " †" if stored is not None and o2v_init_of(stored) == "lecun_normal" else ""
-            cells.append("" if s is None else f"{fmt(s['mean'])} ± {fmt(s['se'])} ({s['n']}){mark}")
+            cells.append("" if s is None else f"{fmt(s['mean'])} ± {fmt(s['se'])} ({s['n']}){mark}{early_mark(s)}")
         here = (row["o2v"]["mean"] / row["ppo"]["mean"]) if "o2v" in row and "ppo" in row and row["ppo"]["mean"] else None
+        apart = here is not None and early_mark(row["o2v"]) != early_mark(row["ppo"])
         authors = AUTHORS[task]["o2v"] / AUTHORS[task]["ppo"]
         devices = ", ".join(sorted({r["device"] for r in record["pairs"].values() if r["task"] == task}))
-        lines.append(f"| {task} | " + " | ".join(cells) + f" | {fmt(here, 2)} | {authors:.2f} | {devices} |")
+        lines.append(f"| {task} | " + " | ".join(cells) + f" | {fmt(here, 2)}{' ‡' if apart else ''} | "
+                     f"{authors:.2f} | {devices} |")
     if any(o2v_init_of(r) == "lecun_normal" for r in record["pairs"].values()):
         lines += ["", "† O2V with Flax's LeCun-normal head init, the default before session 21 (now the "
                   "baselines' orthogonal init, `o2v_init`); a rerun of the protocol replaces these rows."]
+    if any(early_mark(s) for row in summary.values() for s in row.values()):
+        lines += ["", "@S: no episode ended in the row's last 10% of steps, so its final return is that of the episodes "
+                  "that ended at step S (with 256 envs per seed every 1,000-step episode ends on the same step, "
+                  "every ~262k steps); set it beside another row at that step (the curves), not beside a final "
+                  "return from the last 10%. ‡: O2V's and PPO's final returns come from different steps."]
     lines += ["", "![learning curves, mean over seeds](results/mujoco_1m_curves.png)", "",
               "(Mean over seeds of the training-episode return at each log point, every 32,768 steps, "
               "where episodes ended. On the tasks without early termination every env ends its 1,000-step "
@@ -749,8 +787,9 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
         for key, r in ablations.items():
             s, base_row = mean_se(r["final_return"]), ablation_base(record, r)
             base = None if base_row is None else mean_se(base_row["final_return"])
-            base_cell = "" if base is None else f"{fmt(base['mean'])} ± {fmt(base['se'])} ({base['n']})"
-            lines.append(f"| {key} | {fmt(s['mean'])} ± {fmt(s['se'])} ({s['n']}) | "
+            base_cell = ("" if base is None else
+                         f"{fmt(base['mean'])} ± {fmt(base['se'])} ({base['n']}){early_mark(early_of(base_row))}")
+            lines.append(f"| {key} | {fmt(s['mean'])} ± {fmt(s['se'])} ({s['n']}){early_mark(early_of(r))} | "
                          f"{fmt(mean_se(r['eval_return'])['mean'])} | {base_cell} | {r['device']} |")
     write_section(readme, "mujoco_1m", "\n".join(lines))
     try:

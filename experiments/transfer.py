@@ -23,7 +23,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from experiments.mujoco_1m import (RowShape, config_record, cut_off, extension, failed, final_returns,
+from experiments.mujoco_1m import (RowShape, config_record, cut_off, early_final_step, extension, failed, final_returns,
                                    first_seed_refused, fmt, init_record, mean_curve, mean_se, merge_files,
                                    o2v_init_of, print_todo, protocol_envs, provenance_record, put_row, seed_shortfall,
                                    stale_fields, train_or_resume, up_to_date, write_record, write_section)
@@ -141,6 +141,22 @@ def merge(record: dict, side: dict) -> None:
         put_row(record["pairs"], key, row, shape=TRANSFER_ROWS)
 
 
+def early_steps(row: dict) -> dict:
+    """Each task's `early_final_step`: where no episode ended in a task's last 10% (the GPU's 256
+    synchronised envs), the step its return was taken at instead."""
+    if "curve" not in row or "steps_per_task" not in row:
+        return {}
+    switch = row["steps_per_task"]
+    return {"task1_early_step": early_final_step(row["curve"], 0, switch, WINDOW),
+            "task2_early_step": early_final_step(row["curve"], switch, switch, WINDOW)}
+
+
+def at_steps(s: dict) -> str:
+    """'; task 1 @0.79M, task 2 @1.80M' for the tasks whose return was taken before their window."""
+    early = [f"task {k} @{s[f'task{k}_early_step'] / 1e6:.2f}M" for k in (1, 2) if s.get(f"task{k}_early_step")]
+    return "; " + ", ".join(early) if early else ""
+
+
 def summarize(pairs: dict) -> dict:
     out = {}
     for r in pairs.values():
@@ -149,6 +165,7 @@ def summarize(pairs: dict) -> dict:
                                               "task2": mean_se(r["task2_return"])["mean"],
                                               "task2_se": mean_se(r["task2_return"])["se"], "n": r["seeds"],
                                               "num_envs": r.get("num_envs"), "device": r["device"],
+                                              **early_steps(r),
                                               **({"o2v_init": o2v_init_of(r)} if r["algo"] == "o2v" else {})}
     return out
 
@@ -201,7 +218,12 @@ def report(record: dict) -> str:
             a = AUTHORS.get(pair, {}).get(s["algo"])
             envs = f", {s['num_envs']} envs" if s.get("num_envs") else ""
             lines.append(f"| {pair} | {algo} | {fmt(s['task1'])} -> {fmt(s['task2'])} ± {fmt(s['task2_se'])} "
-                         f"(n={s['n']}{envs}) | {s.get('device', '')} | {'' if a is None else f'{a[0]} -> {a[1]}'} |")
+                         f"(n={s['n']}{envs}{at_steps(s)}) | {s.get('device', '')} | "
+                         f"{'' if a is None else f'{a[0]} -> {a[1]}'} |")
+    if any(at_steps(s) for algos in summary.values() for s in algos.values()):
+        lines += ["", "`task k @S`: no episode ended in that task's last 10% of steps, so its return is that of the "
+                  "episodes that ended at step S (256 envs per seed end their 1,000-step episodes together, every "
+                  "~262k steps); compare it with another row at that step (the curves), not with a task-end return."]
     if any(s.get("o2v_init") == "lecun_normal" for algos in summary.values() for s in algos.values()):
         lines += ["", "`+lecun`: O2V with Flax's LeCun-normal head init, the default before session 21 (now the "
                   "baselines' orthogonal init, `o2v_init`); an orthogonal rerun is its own row beside it."]

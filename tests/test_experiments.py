@@ -26,6 +26,58 @@ def test_final_return_falls_back_to_the_last_point_with_episodes():
     assert final_returns(records, 1000, 0.1) == [3.0]
 
 
+def test_a_final_return_taken_before_its_window_says_at_which_step():
+    """256 synchronised envs end their 1,000-step episodes every ~262k steps, none in a 1M run's last
+    10%: the step the final return falls back to is named; a row with episodes in the window names none."""
+    from experiments.mujoco_1m import early_final_step
+
+    gpu = {"step": [262144, 524288, 786432, 1015808], "return_per_seed": [[1.0, 2.0, 3.0, None]] * 2}
+    assert early_final_step(gpu, 0, 10 ** 6, 0.1) == 786432
+    assert early_final_step(gpu, 0, 10 ** 6, 0.3) is None  # a 30% window (from 700k) holds 786k
+    cpu = {"step": [786432, 983040], "return_per_seed": [[3.0, 4.0], [3.0, None]]}
+    # one seed's last episode ended in the window, the other's at 786k: the earlier one is named
+    assert early_final_step(cpu, 0, 10 ** 6, 0.1) == 786432
+    cpu["return_per_seed"][1][1] = 5.0
+    assert early_final_step(cpu, 0, 10 ** 6, 0.1) is None
+    # task 2 of a transfer run: steps after the switch only, the window the last 10% of task 2
+    two = {"step": [786432, 1048576, 1802240, 2031616], "return_per_seed": [[1.0, None, 3.0, None]]}
+    assert early_final_step(two, 0, 1048576, 0.1) == 786432
+    assert early_final_step(two, 1048576, 1048576, 0.1) == 1802240
+    two["return_per_seed"][0][3] = 4.0
+    assert early_final_step(two, 1048576, 1048576, 0.1) is None
+    assert early_final_step({"step": [1], "return_per_seed": [[None]]}, 0, 10, 0.1) is None
+
+
+def test_both_tables_mark_a_return_taken_before_its_window_and_a_ratio_across_steps(tmp_path):
+    from experiments import mujoco_1m, transfer
+
+    early = {"step": [524288, 786432, 1015808], "return_per_seed": [[1.0, 2.0, None]]}
+    late = {"step": [786432, 983040], "return_per_seed": [[1.0, 2.0]]}
+    record = {"pairs": {"halfcheetah/o2v": _row("halfcheetah", "o2v", [2000.0], curve=late, o2v_init="orthogonal"),
+                        "halfcheetah/ppo": _row("halfcheetah", "ppo", [1000.0], curve=early),
+                        "swimmer/o2v": _row("swimmer", "o2v", [30.0], curve=early, o2v_init="orthogonal"),
+                        "swimmer/ppo": _row("swimmer", "ppo", [20.0], curve=early)},
+              "param_counts": {}}
+    readme = tmp_path / "README.md"
+    mujoco_1m.report(record, readme, tmp_path)
+    text = readme.read_text()
+    assert "| halfcheetah | 2,000.0 ± — (1) | 1,000.0 ± — (1) @786k |  |  |  | 2.00 ‡ | 1.21 | cpu |" in text
+    assert "| swimmer | 30.0 ± — (1) @786k | 20.0 ± — (1) @786k |  |  |  | 1.50 | 1.42 | cpu |" in text
+    assert "@S: no episode ended in the row's last 10% of steps" in text
+
+    switch = 1048576
+    row = {"pair": "cheetah", "algo": "dac", "freeze_embeddings": False, "seeds": 1, "steps_per_task": switch,
+           "task1_return": [300.0], "task2_return": [150.0]}
+    gpu = dict(row, device="NVIDIA H200", num_envs=256,
+               curve={"step": [786432, 1802240, 2031616], "return_per_seed": [[300.0, 150.0, None]]})
+    cpu = dict(row, device="cpu", num_envs=64, curve={"step": [1015808, 2031616], "return_per_seed": [[300.0, 150.0]]})
+    table = transfer.report({"device": "cpu", "pairs": {"cheetah/dac": cpu, "cheetah/dac@gpu": gpu}})
+    assert "| cheetah | dac | 300.0 -> 150.0 ± — (n=1, 64 envs) | cpu |" in table
+    assert "| cheetah | dac@gpu | 300.0 -> 150.0 ± — (n=1, 256 envs; task 1 @0.79M, task 2 @1.80M) | NVIDIA H200 |" in table
+    assert "`task k @S`: no episode ended in that task's last 10%" in table
+    assert transfer.summarize({"cheetah/dac@gpu": gpu})["cheetah"]["dac@gpu"]["task2_early_step"] == 1802240
+
+
 def test_steps_to_fraction_for_rising_and_falling_curves():
     steps = [0, 100, 200, 300]
     assert steps_to_fraction(steps, [0.0, 50.0, 95.0, 100.0], final=100.0, first=0.0) == 200
@@ -98,7 +150,7 @@ def test_mujoco_1m_report_names_each_tasks_device(tmp_path):
     def pair(task, algo, device, finals):
         return {"task": task, "algo": algo, "device": device, "final_return": finals, "eval_return": finals,
                 "steps_to_90pct": [None] * len(finals), "params": 10,
-                "curve": {"step": [1], "return_per_seed": [[f] for f in finals]}}
+                "curve": {"step": [10 ** 6], "return_per_seed": [[f] for f in finals]}}
 
     record = {"pairs": {"swimmer/o2v": pair("swimmer", "o2v", "cpu", [60.0, 40.0]),
                         "swimmer/ppo": pair("swimmer", "ppo", "cpu", [40.0, 40.0]),
@@ -128,12 +180,12 @@ def test_mujoco_1m_set_runs_an_ablation_beside_the_protocol_row_not_in_its_place
         seen["dir"] = mujoco_1m.run_dir(runs_dir, task, algo, tuple(args.set))
         return {"task": task, "algo": algo, "seeds": args.seeds, "steps": args.steps, "device": "cpu",
                 "final_return": [30.0, 50.0], "eval_return": [60.0, 60.0], "steps_to_90pct": [None, None],
-                "params": 10, "curve": {"step": [1], "return_per_seed": [[30.0], [50.0]]}, "wall_s": 1.0,
+                "params": 10, "curve": {"step": [args.steps], "return_per_seed": [[30.0], [50.0]]}, "wall_s": 1.0,
                 "sps_train": 1.0, "set": sorted(args.set), "o2v_init": "orthogonal"}
 
     protocol_row = {"task": "hopper", "algo": "o2v", "seeds": 2, "steps": 10 ** 6, "device": "cpu", "o2v_init": "orthogonal",
                     "final_return": [10.0, 20.0], "eval_return": [15.0, 15.0], "steps_to_90pct": [None, None],
-                    "params": 10, "curve": {"step": [1], "return_per_seed": [[10.0], [20.0]]}}
+                    "params": 10, "curve": {"step": [10 ** 6], "return_per_seed": [[10.0], [20.0]]}}
     out = tmp_path / "m.json"
     out.write_text(json.dumps({"pairs": {"hopper/o2v": protocol_row}, "param_counts": {}}))
     monkeypatch.setattr(mujoco_1m, "run_pair", fake_run_pair)
@@ -154,7 +206,7 @@ def test_mujoco_1m_set_runs_an_ablation_beside_the_protocol_row_not_in_its_place
 def _row(task, algo, finals, **extra):
     return {"task": task, "algo": algo, "seeds": len(finals), "steps": 10 ** 6, "device": "cpu",
             "final_return": finals, "eval_return": finals, "steps_to_90pct": [None] * len(finals), "params": 10,
-            "curve": {"step": [1], "return_per_seed": [[f] for f in finals]}, **extra}
+            "curve": {"step": [10 ** 6], "return_per_seed": [[f] for f in finals]}, **extra}
 
 
 def test_promote_makes_the_new_init_rows_the_protocol_and_keeps_the_old_ones_as_ablations(tmp_path, capsys):
@@ -268,7 +320,7 @@ def test_merge_adds_side_files_pairs_and_refuses_missing_files(tmp_path, capsys)
 
     def m1m_pair(task, algo, device, finals):
         return {"task": task, "algo": algo, "device": device, "final_return": finals, "eval_return": finals,
-                "steps_to_90pct": [None], "params": 10, "curve": {"step": [1], "return_per_seed": [finals]}}
+                "steps_to_90pct": [None], "params": 10, "curve": {"step": [10 ** 6], "return_per_seed": [finals]}}
 
     main, side = tmp_path / "m.json", tmp_path / "side.json"
     main.write_text(json.dumps({"pairs": {"swimmer/o2v": m1m_pair("swimmer", "o2v", "cpu", [50.0]),
@@ -362,7 +414,8 @@ def test_transfer_merge_keeps_cpu_rows_beside_gpu_rows_of_the_same_pair(tmp_path
     assert set(merged["pairs"]) == {"cartpole/ppo", "cartpole/ppo@gpu"}
     assert merged["summary"]["cartpole"]["ppo"]["task2"] == 670.0
     assert merged["summary"]["cartpole"]["ppo@gpu"] == {"algo": "ppo", "task1": 1.0, "task2": 400.0, "task2_se": 0.0, "n": 10,
-                                                         "num_envs": 256, "device": "NVIDIA H100 80GB HBM3"}
+                                                         "num_envs": 256, "device": "NVIDIA H100 80GB HBM3",
+                                                         "task1_early_step": None, "task2_early_step": None}
     assert merged["device"] == "NVIDIA H100 80GB HBM3, cpu"
     assert main(["--out", str(out), "--merge", str(tmp_path / "missing.json")]) == 2
 
