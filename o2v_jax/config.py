@@ -118,6 +118,11 @@ class TrainConfig:
     refresh_resets: bool = True
     """After every chunk, give the envs fresh initial states for their next resets; False keeps
     each env's first reset state for the whole run, as Brax's AutoResetWrapper does."""
+    stagger_episodes: bool = False
+    """Start each env's first episode (and its first after a task switch) at a uniformly random
+    step of its time limit, cut short there as a time limit, so that many envs' fixed-length
+    episodes end spread over the run: unstaggered, 256 envs x 1,000 steps all end on one step
+    every 256k steps, none in a 1M-step run's last 10%. False: every env starts at 0 (Brax)."""
     normalize_advantages: bool = True
     """Standardise each advantage over the whole batch (authors' choice)."""
     gae_horizon: int = 0

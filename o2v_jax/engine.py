@@ -100,6 +100,11 @@ def clip_by_global_norm(grads, max_norm):
     return jax.tree.map(lambda g: g * scale, grads), norm
 
 
+# The episode stagger draws from its own fold of a key, so turning it on leaves every other draw
+# (params, resets, rollouts) as it was.
+STAGGER_STREAM = 0x57A6
+
+
 @dataclass(frozen=True)
 class Trainer:
     config: TrainConfig
@@ -131,13 +136,24 @@ class Trainer:
             params=params,
             opt_state=self.optimizer.init(ravel_pytree(params)[0]),
             obs_stats=normalizer.RunningStats.create(self.obs_size),
-            env_state=env_state,
+            env_state=self.stagger(env_state, jax.random.fold_in(key, STAGGER_STREAM)),
             agent_carry=self.agent.initial_carry(n),
             episode=EpisodeStats(ret=jnp.zeros((n,), jnp.float32), length=jnp.zeros((n,), jnp.float32)),
             hparams=(hparams or self.config.hparams).as_arrays(),
             key=k_next,
             iteration=jnp.zeros((), jnp.int32),
         )
+
+    def stagger(self, env_state, key: jax.Array):
+        """`env_state` with each env's time-limit counter at a random whole number of agent steps
+        in [0, episode_length) where config.stagger_episodes; else unchanged."""
+        cfg = self.config
+        if not cfg.stagger_episodes:
+            return env_state
+        steps = env_state.info["steps"]  # [num_envs]
+        agent_steps = -(-cfg.episode_length // cfg.action_repeat)
+        offsets = jax.random.randint(key, steps.shape, 0, agent_steps) * cfg.action_repeat
+        return env_state.replace(info=dict(env_state.info, steps=offsets.astype(steps.dtype)))
 
     # ---- between chunks: fresh initial states for the auto-reset --------------------------
     @staticmethod
@@ -371,7 +387,8 @@ class Trainer:
             fresh_env_state = self.env.reset(self.reset_key(state))
         n = self.config.num_envs
         return state.replace(
-            env_state=fresh_env_state, agent_carry=self.agent.initial_carry(n),
+            env_state=self.stagger(fresh_env_state, jax.random.fold_in(state.key, STAGGER_STREAM)),
+            agent_carry=self.agent.initial_carry(n),
             episode=EpisodeStats(ret=jnp.zeros((n,), jnp.float32), length=jnp.zeros((n,), jnp.float32)),
             key=jax.random.split(state.key)[1])
 

@@ -92,6 +92,7 @@ def describe(config: TrainConfig, num_devices: int = 1) -> str:
         f"recompute={config.recompute_advantages} time_limits={_time_limits(config)} "
         f"obs_norm={config.normalize_observations} obs_clip={config.obs_clip} "
         f"normalizer_first={config.normalizer_first} refresh_resets={config.refresh_resets} "
+        f"stagger_episodes={config.stagger_episodes} "
         f"adam_eps={config.adam_eps:g}\n"
         f"  lr={hp.learning_rate} clip={hp.clip_eps} discount={hp.discount} lambda={hp.gae_lambda} "
         f"reward_scaling={hp.reward_scaling} {_entropy_coefs(config)} max_grad_norm={hp.max_grad_norm}\n"

@@ -83,6 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refresh-resets", action=argparse.BooleanOptionalAction, default=None,
                    help="fresh initial states for the envs after every chunk (default: on; off for --preset "
                         "brax, whose AutoResetWrapper keeps each env's first)")
+    p.add_argument("--stagger-episodes", action=argparse.BooleanOptionalAction, default=None,
+                   help="start each env's first episode at a random step of its time limit, so many envs' "
+                        "fixed-length episodes do not all end on one step (default: off; on in the paper "
+                        "protocol above 100 envs per seed)")
     p.add_argument("--no-progress", action="store_true", help="plain log lines instead of a progress bar")
     p.add_argument("--compile-cache", default=None, metavar="DIR",
                    help="persistent XLA compilation cache, so a rerun or a resume of the same configuration "
@@ -146,7 +150,7 @@ def _changes_from_args(args: argparse.Namespace) -> tuple[dict, dict]:
             changes[field] = value
     if args.recompute_advantages is not None:
         changes["recompute_advantages"] = args.recompute_advantages
-    for field in ("normalizer_first", "refresh_resets", "drop_truncated"):
+    for field in ("normalizer_first", "refresh_resets", "drop_truncated", "stagger_episodes"):
         if getattr(args, field) is not None:
             changes[field] = getattr(args, field)
     if args.transfer is not None:

@@ -136,7 +136,7 @@ def test_the_settings_header_names_what_each_algorithm_has_and_the_data_path():
     brax = describe(brax_ppo("ant"))
     assert "options" not in brax and "init=lecun_uniform" in brax and "tanh-gaussian" in brax
     assert "advantage=brax gae_horizon=5 recompute=True time_limits=dropped" in brax
-    assert "obs_clip=0.0 normalizer_first=True refresh_resets=False adam_eps=1e-08" in brax
+    assert "obs_clip=0.0 normalizer_first=True refresh_resets=False stagger_episodes=False adam_eps=1e-08" in brax
     assert "entropy=0.01 " in brax and "option_entropy" not in brax and "action_entropy" not in brax
     cpu = preset("ant", accelerator=False)
     o2v = describe(replace(cpu, num_options=6))

@@ -340,3 +340,46 @@ def test_drop_truncated_without_recompute_zeroes_the_time_limit_steps():
     np.testing.assert_allclose(targets["action_ret"][4], reward[4] + gamma * value[5], rtol=1e-5, atol=1e-5)
     kept = jax.jit(make_train(replace(config, drop_truncated=False)).make_batch)(state, traj).targets
     assert np.abs(np.asarray(kept["action_ret"]).reshape(shape)[4] - targets["action_ret"][4]).max() > 1e-3
+
+
+def test_staggered_episodes_end_spread_over_the_first_time_limit_and_again_after_a_switch():
+    """Each env's first episode starts at a random step of its time limit and ends there as a
+    time limit; every later one is full length. Unstaggered, all eight envs end on step 20."""
+    config = replace(TINY, stagger_episodes=True)
+    trainer = make_train(config)
+    key = jax.random.PRNGKey(7)
+    state = jax.jit(trainer.init)(key)
+    offsets = np.asarray(state.env_state.info["steps"])
+    assert offsets.dtype == np.float32 and np.all(offsets == np.round(offsets))
+    assert offsets.min() >= 0 and offsets.max() < config.episode_length and len(set(offsets)) > 2
+    step, zeros = jax.jit(trainer.env.step), jnp.zeros((config.num_envs, trainer.action_size))
+    env_state, ends, truncated = state.env_state, [[] for _ in offsets], []
+    for t in range(1, 2 * config.episode_length + 1):
+        env_state = step(env_state, zeros)
+        for i in np.flatnonzero(np.asarray(env_state.done)):
+            ends[i].append(t)
+            truncated.append(float(env_state.info["truncation"][i]))
+    for i, off in enumerate(offsets):
+        first = config.episode_length - int(off)  # in 1..20, so the full-length second one ends by step 40
+        assert ends[i] == [first, first + config.episode_length]
+    assert truncated and all(t == 1.0 for t in truncated)  # the point env never terminates
+    plain = jax.jit(make_train(TINY).init)(key)
+    assert np.all(np.asarray(plain.env_state.info["steps"]) == 0)
+    # the stagger draws its own key: params, resets and the rest of the state are the unstaggered run's
+    jax.tree.map(np.testing.assert_array_equal, plain.params, state.params)
+    np.testing.assert_array_equal(plain.env_state.obs, state.env_state.obs)
+    switched = jax.jit(trainer.switch_task)(state)
+    again = np.asarray(switched.env_state.info["steps"])
+    assert len(set(again)) > 2 and not np.array_equal(again, offsets)
+    # the staggered state's types are the step's: one compile of the chunk over two calls
+    chunk = jax.jit(trainer.train_chunk)
+    state, _ = chunk(state)
+    state, _ = chunk(state)
+    assert chunk._cache_size() == 1
+
+
+def test_the_paper_protocol_staggers_episodes_where_its_envs_would_end_them_together():
+    from o2v_jax.presets import paper
+
+    # 256 x 1,000 steps end every 256k (none in a 1M run's last 100k); 64 x 1,000 every 64k
+    assert paper("ant", "o2v", 256).stagger_episodes and not paper("ant", "o2v", 64).stagger_episodes
