@@ -1,5 +1,7 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else tr fish (O2V, DAC).
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else hc ppo.
+# Since session 51 the GPU protocol staggers episode starts (presets.paper), so that a GPU row's final return
+# comes from its last 10% as a CPU row's does; every GPU row before it is stale (`--todo` lists them).
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
 # Each step fits one 600 s call with its setup; a 1M-step pair of 10 seeds x 256 envs took 190-390 s
 # on one H100/H200 (halfcheetah O2V 241 s, humanoidstandup O2V 357 s and 388 s), so a humanoidstandup step is one
@@ -15,22 +17,21 @@ case "$STEP:$DEV" in
   auto:*H100*|parity:*)
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds ${SEEDS:-3} --only ours --out $OUT/brax_parity.json ;;
-  # humanoidstandup's O2V row at the orthogonal init (done in session 50, H200: 388 s; kept for a rerun)
-  orth2:*) m1m orth2 --tasks humanoidstandup --algos o2v ;;
-  # humanoidstandup at the default physics, one agent per call: all five done (sessions 50-51, H200); kept for reruns
-  hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppoc} ;;
+  # one (task, agent) of issue 6 per call, staggered: halfcheetah's GPU rows first (PPO, then DAC: its O2V, PPOC and
+  # AHP rows are the CPU's), then humanoidstandup's five (unstaggered in sessions 50-51, H200: 329-388 s each)
+  auto:*|hc:*) m1m hc --tasks halfcheetah --algos ${2:-ppo} ;;   # then hc dac
+  hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-o2v} ;;
   # issue 6's Brax-scale rows (one record per device, so H100 only: Brax PPO's ant figures are H100's);
   # seeded from the committed record, whose runs at the same steps are skipped: copy $OUT's file back
   bs:*H100*)
     [ -f experiments/results/brax_scale.json ] && cp experiments/results/brax_scale.json $OUT/
     timeout ${T:-560} python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v ppo brax} --out $OUT/brax_scale.json ;;
   bs:*) echo "bs runs on an H100 only (got $DEV)"; exit 2 ;;
-  # `python -m experiments.transfer --todo --device gpu` lists the rows left (session 51: cheetah's three and fish ppo
-  # done; left fish o2v dac, walker1, walker2 x o2v ppo dac); 2M-step pairs took 90-270 s (cheetah o2v 264 s), so two fit a call:
+  # `python -m experiments.transfer --todo --device gpu` lists the rows left (all six pairs x o2v ppo dac since the
+  # stagger; session 51's cheetah and fish ppo rows are unstaggered); 2M-step pairs took 90-270 s (cheetah o2v 264 s,
+  # cheetah's three 582 s in one call, DAC cut at 1M), so two fit a call:
   # on the still-warm machine `ALGOS=dac bash experiments/gpu_steps.sh tr PAIR` resumes a cut pair from /tmp/truns
   # (reacher dac, session 25: $OUT starts empty, so name only the cut agent); ALGOS picks the agents
-  # auto elsewhere: fish's O2V and DAC (fish PPO done, session 51: 134 s; cheetah's three took 264 / 167 / ~230 s)
-  auto:*) timeout ${T:-540} python -m experiments.transfer --pairs fish --algos o2v dac --seeds 10 --out $OUT/t.json --runs-dir /tmp/truns ;;
   tr:*) timeout ${T:-540} python -m experiments.transfer --pairs ${2:-cheetah} --algos ${ALGOS:-o2v dac} --seeds 10 --out $OUT/t.json --runs-dir /tmp/truns ;;
   flags:*)
     SP=$(python -c "import jaxlib,os;print(os.path.dirname(os.path.dirname(jaxlib.__file__)))")

@@ -401,9 +401,10 @@ def run_pair(task: str, algo: str, args, runs_dir: Path) -> dict:
 
 def stale_fields(row: dict, config) -> list[str]:
     """The config fields (`hparams.x` for HParams) on which a stored row differs from `config`,
-    the step budget aside; for rows without a recorded config, `o2v_init` if the init differs."""
+    the step budget aside. Rows without a recorded config (before session 22) know their O2V head init
+    and, as they predate it, that their episodes were not staggered (`stagger_episodes`)."""
     if "config" not in row:
-        return [] if same_init(row, config) else ["o2v_init"]
+        return ([] if same_init(row, config) else ["o2v_init"]) + (["stagger_episodes"] if config.stagger_episodes else [])
     from o2v_jax.config import from_dict, to_dict
 
     def flat(config_dict):

@@ -583,6 +583,13 @@ def test_todo_lists_the_pairs_without_a_row_of_the_protocol_and_why(tmp_path, ca
     assert "--tasks ant --algos o2v ppo dac --seeds 10" in printed
     assert mujoco_1m.todo({"pairs": {}}, ["hopper"], ["ppo"], 10, 10 ** 6) == [
         {"key": "hopper/ppo", "task": "hopper", "algo": "ppo", "why": "no row"}]
+    # A row from before configs were recorded predates the episode stagger too: at 256 envs, where
+    # the protocol now staggers, it is stale; at 64, where it does not, it answers its pair.
+    old = {"seeds": 10, "steps": 10 ** 6, "device": "NVIDIA H200"}
+    configless = {"ant/ppoc": dict(old, task="ant", algo="ppoc", num_envs=256),
+                  "ant/ahp": dict(old, task="ant", algo="ahp", num_envs=64)}
+    assert [(m["key"], m["why"]) for m in mujoco_1m.todo({"pairs": configless}, ["ant"], ["ppoc", "ahp"], 10, 10 ** 6)] == [
+        ("ant/ppoc", "config differs: stagger_episodes")]
 
 
 def test_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_path, monkeypatch, capsys):
