@@ -116,13 +116,14 @@ def paper(env: str, algo: str, num_envs: int = 256) -> TrainConfig:
     run time, see experiments/README.md)."""
     if 8192 % num_envs:
         raise ValueError(f"num_envs must divide 8192, got {num_envs}")
+    total_steps = 1_000_000
     return TrainConfig(
-        env=env, algo=algo, total_steps=1_000_000, num_envs=num_envs, unroll_length=8192 // num_envs,
+        env=env, algo=algo, total_steps=total_steps, num_envs=num_envs, unroll_length=8192 // num_envs,
         num_epochs=_PAPER_EPOCHS.get(algo, 10), num_minibatches=8192 // 64, update_mode="alternating",
         bootstrap_truncation=False, iterations_per_chunk=4,
         # Unstaggered, 256 envs' 1,000-step episodes all end every 256k steps, none in the last 10% that
         # the final return averages (a GPU row's came from 786k until session 51); 64 envs' end every 64k.
-        stagger_episodes=num_envs * TrainConfig.episode_length > 1_000_000 // 10,
+        stagger_episodes=num_envs * TrainConfig.episode_length > total_steps // 10,
         hparams=HParams(discount=0.99, gae_lambda=0.95, clip_eps=0.2, learning_rate=3e-4, max_grad_norm=0.5,
                         option_entropy_coef=0.01, action_entropy_coef=0.0),
     )
