@@ -72,6 +72,11 @@ def count_params(config) -> int:
     return int(sum(math.prod(x.shape) for x in jax.tree.leaves(shapes)))
 
 
+def in_window(step: int, total_steps: int, window: float) -> bool:
+    """Whether a log step lies in the last `window` of a run's `total_steps`: the final return's window."""
+    return step > (1 - window) * total_steps
+
+
 def final_returns(records: list[dict], total_steps: int, window: float) -> list[float | None]:
     """Per seed: the episode-count-weighted mean return of the log points in the last `window`
     of the run (widened back to the last log point with finished episodes if it has none)."""
@@ -80,7 +85,7 @@ def final_returns(records: list[dict], total_steps: int, window: float) -> list[
     for s in range(num_seeds):
         pts = [(r["step"], r["episode_return_per_seed"][s], r["episode_count_per_seed"][s]) for r in records
                if r["episode_return_per_seed"][s] is not None and r["episode_count_per_seed"][s] > 0]
-        recent = [p for p in pts if p[0] > (1 - window) * total_steps] or pts[-1:]
+        recent = [p for p in pts if in_window(p[0], total_steps, window)] or pts[-1:]
         count = sum(p[2] for p in recent)
         out.append(sum(p[1] * p[2] for p in recent) / count if count else None)
     return out
@@ -97,7 +102,7 @@ def early_final_step(curve: dict, start: int, steps: int, window: float) -> int 
         ended = [t for t, v in zip(curve["step"], returns) if v is not None and start < t <= start + steps]
         if ended:
             last.append(max(ended))
-    if not last or min(last) - start > (1 - window) * steps:
+    if not last or in_window(min(last) - start, steps, window):
         return None
     return int(min(last))
 
@@ -710,7 +715,7 @@ def fmt(x, digits=1):
 def early_mark(s: dict) -> str:
     """' @786k' for a summary entry whose final return was taken before its window, else ''."""
     step = s.get("early_final_step")
-    return "" if step is None else f" @{step / 1e6:.2f}M" if step >= 1_000_000 else f" @{step // 1000}k"
+    return "" if step is None else f" @{step // 1000}k"
 
 
 def write_section(readme: Path, name: str, text: str) -> None:
