@@ -1,5 +1,5 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else hc ppo.
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else hsu ppoc.
 # Since session 51 the GPU protocol staggers episode starts (presets.paper), so that a GPU row's final return
 # comes from its last 10% as a CPU row's does; every GPU row before it is stale (`--todo` lists them).
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
@@ -17,10 +17,12 @@ case "$STEP:$DEV" in
   auto:*H100*|parity:*)
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds ${SEEDS:-3} --only ours --out $OUT/brax_parity.json ;;
-  # one (task, agent) of issue 6 per call, staggered: halfcheetah's GPU rows first (PPO, then DAC: its O2V, PPOC and
-  # AHP rows are the CPU's), then humanoidstandup's five (unstaggered in sessions 50-51, H200: 329-388 s each)
-  auto:*|hc:*) m1m hc --tasks halfcheetah --algos ${2:-ppo} ;;   # then hc dac
-  hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-o2v} ;;
+  # one (task, agent) of issue 6 per call, staggered. Session 52 (H200) reran halfcheetah's PPO and DAC (its O2V,
+  # PPOC and AHP rows are the CPU's; 176-186 s) and humanoidstandup's O2V, PPO and DAC (324-370 s); left:
+  # humanoidstandup's PPOC and AHP (unstaggered in session 51, 336-338 s each)
+  auto:*) m1m hsu --tasks humanoidstandup --algos ppoc ;;   # then hsu ahp
+  hc:*) m1m hc --tasks halfcheetah --algos ${2:-ppo} ;;
+  hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppoc} ;;
   # issue 6's Brax-scale rows (one record per device, so H100 only: Brax PPO's ant figures are H100's);
   # seeded from the committed record, whose runs at the same steps are skipped: copy $OUT's file back
   bs:*H100*)
