@@ -19,7 +19,8 @@ case "$STEP:$DEV" in
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds ${SEEDS:-3} --only ours --out $OUT/brax_parity.json ;;
   # one (task, agent) of issue 6 per call, staggered. Session 52 (H200) reran halfcheetah's PPO and DAC (its O2V,
   # PPOC and AHP rows are the CPU's; 176-186 s) and humanoidstandup's O2V, PPO and DAC (324-370 s); left:
-  # humanoidstandup's PPOC and AHP (unstaggered in session 51, 336-338 s each)
+  # humanoidstandup's PPOC and AHP (unstaggered in session 51, 336-338 s each); then `hc o2v`, `hc ppoc`, `hc ahp`
+  # put halfcheetah's whole row on the GPU (--merge moves each CPU row it replaces to `halfcheetah/ALGO device=cpu`)
   auto:*) m1m hsu --tasks humanoidstandup --algos ppoc ;;   # then hsu ahp
   hc:*) m1m hc --tasks halfcheetah --algos ${2:-ppo} ;;
   hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppoc} ;;

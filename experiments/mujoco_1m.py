@@ -183,7 +183,7 @@ def pair_key(task: str, algo: str, changes: tuple[str, ...] = ()) -> str:
 def protocol_envs(device: str) -> int:
     """The protocol's envs per seed on `device` (a row's `device`): a CPU pays per env, an
     accelerator per sequential step."""
-    return PROTOCOL["num_envs_cpu"] if device.lower() == "cpu" else PROTOCOL["num_envs_gpu"]
+    return PROTOCOL["num_envs_cpu"] if device_class(device) == "cpu" else PROTOCOL["num_envs_gpu"]
 
 
 def shape_changes(num_envs: int | None, device: str) -> tuple[str, ...]:
@@ -199,9 +199,23 @@ def set_changes(row: dict, key: str | None = None) -> list[str]:
     return list(row.get("set") or [c for c in (key or "").split(" ")[1:] if not c.startswith("num_envs=")])
 
 
+def device_class(device: str) -> str:
+    """'cpu' or 'gpu': the two kinds of machine the protocol has a shape for (an H100's row and an
+    H200's are one protocol's)."""
+    return "cpu" if device.lower() == "cpu" else "gpu"
+
+
+def device_aside(row: dict) -> tuple[str, ...]:
+    """('device=cpu',) for a protocol row moved aside by another device's protocol row
+    (retire_replaced), so it keys as an ablation beside its replacement; () for any other."""
+    return (f"device={device_class(row['device'])}",) if row.get("other_device") else ()
+
+
 def row_changes(row: dict, key: str | None = None) -> tuple[str, ...]:
-    """What a stored row changed of the protocol, sorted: its `set_changes` and its `shape_changes`."""
-    return tuple(sorted(set(set_changes(row, key)) | set(shape_changes(row.get("num_envs"), row.get("device", "")))))
+    """What a stored row changed of the protocol, sorted: its `set_changes`, its `shape_changes`
+    and its `device_aside`."""
+    return tuple(sorted(set(set_changes(row, key)) | set(shape_changes(row.get("num_envs"), row.get("device", "")))
+                        | set(device_aside(row))))
 
 
 def row_key(row: dict, key: str | None = None) -> str:
@@ -310,20 +324,34 @@ def ablation_base(record: dict, row: dict) -> dict | None:
     return (same_device or candidates or [None])[0]
 
 
-def retire_other_init(pairs: dict, ablations: dict, key: str, row: dict) -> None:
-    """Before `row` takes the protocol key `key` of `pairs`: where the O2V row there trained with
-    another head init (the LeCun rows from before session 21), move it to `ablations` under that
-    init ('humanoidstandup/o2v o2v_init=lecun_normal'), so that a protocol rerun at the new
-    default, run here or merged from a GPU call, keeps the measured row beside its replacement.
-    ValueError, nothing moved, where a row is already there."""
+def retire_replaced(pairs: dict, ablations: dict, key: str, row: dict) -> None:
+    """Before `row` takes the protocol key `key` of `pairs`: move the row there to `ablations` where
+    it measured something `row` does not repeat, so that a rerun, here or merged from a GPU call,
+    keeps it beside its replacement:
+    - an O2V row of another head init (the LeCun rows from before session 21) goes under that init
+      ('humanoidstandup/o2v o2v_init=lecun_normal');
+    - a row of the other kind of device (a CPU row replaced by a GPU row, each at its device's
+      protocol shape, or the reverse) goes under its device ('halfcheetah/o2v device=cpu'), so a
+      task's agents can all move to one device without losing a measured row.
+    Another row of the same init and device kind is a rerun and just replaces. ValueError, nothing
+    moved, where a row is already under the new key."""
     old = pairs.get(key)
-    init = None if old is None else o2v_init_of(old)
-    if init is None or init == o2v_init_of(row):
+    if old is None:
         return
-    moved = dict(old, set=[f"o2v_init={init}"], o2v_init=init)
+    init = o2v_init_of(old)
+    other_init = init is not None and init != o2v_init_of(row)
+    other_device = "device" in row and device_class(old["device"]) != device_class(row["device"])
+    if not (other_init or other_device):
+        return
+    moved = dict(old)
+    if other_init:
+        moved.update(set=sorted(set_changes(old) + [f"o2v_init={init}"]), o2v_init=init)
+    if other_device:
+        moved["other_device"] = True
     moved_key = row_key(moved)
     if moved_key in ablations:
-        raise ValueError(f"{key}'s {init} row would move to the ablation {moved_key!r}, which holds a row already")
+        what = f"its {init} row" if other_init else "its row"
+        raise ValueError(f"{key}'s {what} would move to the ablation {moved_key!r}, which holds a row already")
     ablations[moved_key] = moved
 
 
@@ -341,7 +369,7 @@ def promote(record: dict, change: str) -> list[str]:
         row = ablations.pop(key)
         protocol_key = pair_key(row["task"], row["algo"])
         new = dict({k: v for k, v in row.items() if k != "set"}, o2v_init=value)
-        retire_other_init(record["pairs"], ablations, protocol_key, new)
+        retire_replaced(record["pairs"], ablations, protocol_key, new)
         record["pairs"][protocol_key] = new
         done.append(row["task"])
     for key in list(ablations):
@@ -585,15 +613,15 @@ def first_seed_refused(table: dict, keys, first: int) -> bool:
     return bool(short)
 
 
-def retire_refused(record: dict, args) -> bool:
-    """Whether a protocol call must stop before any training (one error line) because a row it
-    would replace, of another O2V init, has nowhere to go (retire_other_init's test), so that
-    no trained row is lost to the error."""
+def retire_refused(record: dict, args, device: str) -> bool:
+    """Whether a protocol call on `device` must stop before any training (one error line) because
+    a row it would replace, of another O2V init or device kind, has nowhere to go (retire_replaced's
+    test), so that no trained row is lost to the error."""
     try:
         for task in args.tasks:
             for algo in args.algos:
-                retire_other_init(record["pairs"], dict(record.get("ablations", {})), pair_key(task, algo),
-                                  {"algo": algo, **init_record(pair_config(task, algo, args))})
+                retire_replaced(record["pairs"], dict(record.get("ablations", {})), pair_key(task, algo),
+                                {"algo": algo, "device": device, **init_record(pair_config(task, algo, args))})
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return True
@@ -681,7 +709,7 @@ def merge(record: dict, side: dict) -> None:
     for name in tables:
         for key, row in side.get(name, {}).items():
             if name == "pairs":
-                retire_other_init(tables["pairs"], tables["ablations"], key, row)
+                retire_replaced(tables["pairs"], tables["ablations"], key, row)
             put_row(tables[name], key, row)
     record.update({name: table for name, table in tables.items() if table or name in record})
     for task, counts in side.get("param_counts", {}).items():
@@ -786,7 +814,9 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
     ablations = record.get("ablations", {})
     if ablations:
         lines += ["", "Ablations (`--set FIELD=VALUE`: the protocol with config changes; `num_envs=N`: a `--num-envs` "
-                  "other than the device's protocol, 64 on a CPU and 256 on a GPU), each beside the row it changed "
+                  "other than the device's protocol, 64 on a CPU and 256 on a GPU; `device=cpu`: a protocol row "
+                  "of the other kind of device, moved here when its task's row was run on this one), each beside "
+                  "the row it changed "
                   "one thing of: for one that also names an `o2v_init`, the row of that init; else an ablation with one "
                   "change fewer; else the protocol's row:",
                   "", "| ablation | final return | eval | row it changed | device |", "|---|---|---|---|---|"]
@@ -944,7 +974,7 @@ def main(argv=None) -> int:
     table = record.setdefault("ablations", {}) if changes else record["pairs"]
     if first_seed_refused(table, [pair_key(t, a, changes) for t in args.tasks for a in args.algos], args.first_seed):
         return 2
-    if not changes and retire_refused(record, args):
+    if not changes and retire_refused(record, args, device):
         return 2
     for task in args.tasks:
         for algo in args.algos:
@@ -962,7 +992,7 @@ def main(argv=None) -> int:
             except NonFiniteError as err:
                 return failed(key, err)
             if not changes:
-                retire_other_init(table, record.setdefault("ablations", {}), key, r)
+                retire_replaced(table, record.setdefault("ablations", {}), key, r)
             put_row(table, key, r, alone_ok=True)
             s = mean_se(r["final_return"])
             print(f"{key}: final {fmt(s['mean'])} ± {fmt(s['se'])} (n={s['n']}), eval "

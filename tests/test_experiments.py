@@ -1004,3 +1004,72 @@ def test_a_row_without_a_recorded_config_is_rerun_whole_not_extended(tmp_path, c
     assert "records no config" in capsys.readouterr().err
     [m] = mujoco_1m.todo({"pairs": {"hopper/ppo": row}}, ["hopper"], ["ppo"], 10, 10 ** 6)
     assert m["why"] == "5 of 10 seeds; no config recorded to extend" and "first_seed" not in m
+
+
+def test_a_protocol_row_of_the_other_device_kind_moves_aside_not_away(tmp_path, monkeypatch, capsys):
+    """A GPU protocol row that takes a CPU protocol row's key (a task's agents moving to one
+    device) moves the CPU row to `task/algo device=cpu`, shown beside its replacement and kept
+    there on reload; another GPU's row (H100 for H200) just replaces; an old LeCun CPU row gets
+    both changes in its key; with the ablation taken the merge is refused, the file unchanged, and
+    a training call here (a CPU row replacing a GPU one) stops before anything trains."""
+    from experiments import mujoco_1m
+
+    cpu = _row("halfcheetah", "o2v", [2.0, 4.0], num_envs=64, o2v_init="orthogonal")
+    gpu = _row("halfcheetah", "o2v", [5.0, 7.0], device="NVIDIA H200", num_envs=256, o2v_init="orthogonal")
+    ppo = _row("halfcheetah", "ppo", [8.0, 8.0], device="NVIDIA H200", num_envs=256)
+    out, side = tmp_path / "m.json", tmp_path / "side.json"
+    out.write_text(json.dumps({"pairs": {"halfcheetah/o2v": cpu, "halfcheetah/ppo": ppo}, "param_counts": {}}))
+    side.write_text(json.dumps({"pairs": {"halfcheetah/o2v": gpu}}))
+    assert mujoco_1m.main(["--merge", str(side), "--out", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert record["pairs"] == {"halfcheetah/o2v": gpu, "halfcheetah/ppo": ppo}
+    assert record["ablations"] == {"halfcheetah/o2v device=cpu": dict(cpu, other_device=True)}
+    assert record["summary"]["halfcheetah"]["o2v"]["mean"] == 6.0
+    table = (tmp_path / "m.md").read_text()
+    assert "| halfcheetah/o2v device=cpu | 3.0 ± 1.0 (2) | 3.0 | 6.0 ± 1.0 (2) | cpu |" in table
+    assert "| halfcheetah | 6.0 ± 1.0 (2) | 8.0 ± 0.0 (2) |" in table
+    assert mujoco_1m.keyed(record)["ablations"] == record["ablations"]  # a reload keeps it aside
+
+    # another GPU of the same kind is a rerun: it replaces and moves nothing
+    h100 = dict(gpu, device="NVIDIA H100 80GB HBM3", final_return=[9.0, 9.0])
+    side.write_text(json.dumps({"pairs": {"halfcheetah/o2v": h100}}))
+    assert mujoco_1m.main(["--merge", str(side), "--out", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert record["pairs"]["halfcheetah/o2v"] == h100 and list(record["ablations"]) == ["halfcheetah/o2v device=cpu"]
+
+    # a CPU protocol row again where `device=cpu` is taken: refused, nothing written
+    out.write_text(json.dumps(dict(record, pairs=dict(record["pairs"], **{"halfcheetah/o2v": cpu}))))
+    before = out.read_text()
+    side.write_text(json.dumps({"pairs": {"halfcheetah/o2v": gpu}}))
+    assert mujoco_1m.main(["--merge", str(side), "--out", str(out)]) == 2
+    assert "holds a row already" in capsys.readouterr().err and out.read_text() == before
+
+    # a LeCun CPU row replaced by an orthogonal GPU row carries both changes
+    lecun = _row("halfcheetah", "dac", [1.0], num_envs=64)
+    pairs, ablations = {"halfcheetah/o2v": dict(lecun, algo="o2v")}, {}
+    mujoco_1m.retire_replaced(pairs, ablations, "halfcheetah/o2v", gpu)
+    assert list(ablations) == ["halfcheetah/o2v device=cpu o2v_init=lecun_normal"]
+    assert ablations["halfcheetah/o2v device=cpu o2v_init=lecun_normal"]["set"] == ["o2v_init=lecun_normal"]
+    # a non-O2V CPU row replaced by a GPU row moves under its device only; by a CPU row, not at all
+    pairs, ablations = {"halfcheetah/dac": lecun}, {}
+    mujoco_1m.retire_replaced(pairs, ablations, "halfcheetah/dac", dict(ppo, algo="dac"))
+    assert list(ablations) == ["halfcheetah/dac device=cpu"] and "set" not in ablations["halfcheetah/dac device=cpu"]
+    ablations = {}
+    mujoco_1m.retire_replaced(pairs, ablations, "halfcheetah/dac", dict(lecun, final_return=[3.0]))
+    assert ablations == {}
+
+    # trained here (a CPU): the GPU row it replaces moves to `device=gpu`; with that taken, refused before training
+    dirs = []
+    _fake_training(monkeypatch, mujoco_1m, dirs)
+    here = tmp_path / "cpu.json"
+    gpu_ppo = _row("hopper", "ppo", [1.0, 2.0], device="NVIDIA H200", num_envs=256)
+    here.write_text(json.dumps({"pairs": {"hopper/ppo": gpu_ppo}, "param_counts": {}}))
+    argv = ["--tasks", "hopper", "--algos", "ppo", "--seeds", "2", "--out", str(here), "--runs-dir", str(tmp_path / "runs")]
+    assert mujoco_1m.main(argv) == 0 and dirs == ["hopper-ppo"]
+    record = json.loads(here.read_text())
+    assert record["pairs"]["hopper/ppo"]["device"] == "cpu" and record["pairs"]["hopper/ppo"]["final_return"] == [64.0] * 2
+    assert record["ablations"] == {"hopper/ppo device=gpu": dict(gpu_ppo, other_device=True)}
+    here.write_text(json.dumps(dict(record, pairs={"hopper/ppo": gpu_ppo})))
+    before = here.read_text()
+    assert mujoco_1m.main(argv) == 2 and dirs == ["hopper-ppo"]
+    assert "holds a row already" in capsys.readouterr().err and here.read_text() == before
