@@ -11,8 +11,9 @@ its published per-task PPO settings), Brax's trainer gets the same settings tran
 `benchmarks.brax_parity.brax_settings_for`, and o2v runs its GPU preset (same sizes, envs and
 hyperparameters, the option agent). Every run is one process-local training of one seed with a
 Brax-style evaluation (128 stochastic episodes) at 10 points; experiments/results/brax_scale.json
-is rewritten after every run, and runs already there with the same steps and device are
-skipped, so a call cut off by its time limit loses only the run it was in.
+is rewritten after every run, and runs already there with the same steps are skipped, so a call cut
+off by its time limit loses only the run it was in. The record is one device's (the first that runs
+into it); a call on another device is refused before it trains unless `--out` names another file.
 
 Default budgets fit one run per 10-minute GPU call on an H100 (raw MJX stepping per batched
 step: ant 3.0 ms at 4096 envs, halfcheetah ~25 ms): ant 60M, humanoid 50M, halfcheetah 20M
@@ -69,14 +70,20 @@ def summarize(results: dict) -> dict:
 
 
 def load(path: Path, device: str, steps: dict) -> dict:
-    """The earlier record when it ran on this device; each env's runs kept only at the same steps."""
+    """The record to continue: the earlier one at `path`, each env's runs kept only at the same
+    steps. A record holds one device's runs, so that every ratio in it is a same-device ratio:
+    ValueError (before anything trains) where `path` holds another device's or cannot be read,
+    rather than writing over it."""
     record = {"device": device, "steps": {}, "versions": {}, "results": {}}
     if path.exists():
         try:
             old = json.loads(path.read_text())
-        except json.JSONDecodeError:
-            old = None
-        if old and old.get("device") == device:
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path} is not a results file ({err}); move it away or pass another --out") from None
+        if old.get("device") not in (None, device):
+            raise ValueError(f"{path} holds runs on {old['device']}, not this {device}; pass --out FILE to start "
+                             "this device's record")
+        if old:
             for env, runs in old.get("results", {}).items():
                 if old["steps"].get(env) == steps.get(env):
                     record["results"][env] = runs
@@ -150,7 +157,11 @@ def main(argv=None) -> int:
 
     from o2v_jax.provenance import host, versions
 
-    record = load(out, jax.devices()[0].device_kind, steps)
+    try:
+        record = load(out, jax.devices()[0].device_kind, steps)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     record["versions"], record["host"] = versions(), host()
     for seed in range(args.seeds):
         for env in args.envs:

@@ -24,12 +24,13 @@ case "$STEP:$DEV" in
   auto:*) m1m hsu --tasks humanoidstandup --algos ppoc ;;   # then hsu ahp
   hc:*) m1m hc --tasks halfcheetah --algos ${2:-ppo} ;;
   hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppoc} ;;
-  # issue 6's Brax-scale rows (one record per device, so H100 only: Brax PPO's ant figures are H100's);
-  # seeded from the committed record, whose runs at the same steps are skipped: copy $OUT's file back
-  bs:*H100*)
-    [ -f experiments/results/brax_scale.json ] && cp experiments/results/brax_scale.json $OUT/
+  # issue 6's Brax-scale rows (never run: until session 52 this step waited for an H100). A record is one device's,
+  # so it is seeded from the committed one only where that ran on this GPU (its runs at the same steps are skipped);
+  # otherwise $OUT's is a new device's record. Copy $OUT's file back
+  bs:*)
+    R=experiments/results/brax_scale.json
+    [ -f $R ] && python -c "import json,sys; sys.exit(json.load(open('$R')).get('device') != '$DEV')" && cp $R $OUT/
     timeout ${T:-560} python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v ppo brax} --out $OUT/brax_scale.json ;;
-  bs:*) echo "bs runs on an H100 only (got $DEV)"; exit 2 ;;
   # `python -m experiments.transfer --todo --device gpu` lists the rows left (all six pairs x o2v ppo dac since the
   # stagger; session 51's cheetah and fish ppo rows are unstaggered); 2M-step pairs took 90-270 s (cheetah o2v 264 s,
   # cheetah's three 582 s in one call, DAC cut at 1M), so two fit a call:

@@ -110,7 +110,14 @@ def test_brax_scale_summary_and_continuation(tmp_path):
     brax_scale.save({"device": "H100", "steps": {"ant": 60}, "versions": {}, "results": results}, out)
     assert brax_scale.load(out, "H100", {"ant": 60})["results"] == results  # same device and steps: continue
     assert brax_scale.load(out, "H100", {"ant": 30})["results"] == {}  # another budget: run again
-    assert brax_scale.load(out, "H200", {"ant": 60})["results"] == {}  # another device: start afresh
+    # another device's record is refused, not written over, before anything trains (a CPU here)
+    with pytest.raises(ValueError, match="holds runs on H100"):
+        brax_scale.load(out, "H200", {"ant": 60})
+    before = out.read_text()
+    argv = ["--envs", "ant", "--algos", "ppo", "--out", str(out)]
+    assert brax_scale.main(argv) == 2 and out.read_text() == before
+    out.write_text("{not json")
+    assert brax_scale.main(argv) == 2 and out.read_text() == "{not json"
 
 
 def test_brax_scale_steps_and_configs():
