@@ -80,6 +80,8 @@ def load(path: Path, device: str, steps: dict) -> dict:
             old = json.loads(path.read_text())
         except json.JSONDecodeError as err:
             raise ValueError(f"{path} is not a results file ({err}); move it away or pass another --out") from None
+        if not isinstance(old, dict):
+            raise ValueError(f"{path} is not a results file (no record in it); move it away or pass another --out")
         if old.get("device") not in (None, device):
             raise ValueError(f"{path} holds runs on {old['device']}, not this {device}; pass --out FILE to start "
                              "this device's record")

@@ -116,8 +116,9 @@ def test_brax_scale_summary_and_continuation(tmp_path):
     before = out.read_text()
     argv = ["--envs", "ant", "--algos", "ppo", "--out", str(out)]
     assert brax_scale.main(argv) == 2 and out.read_text() == before
-    out.write_text("{not json")
-    assert brax_scale.main(argv) == 2 and out.read_text() == "{not json"
+    for bad in ("{not json", "[1, 2]"):
+        out.write_text(bad)
+        assert brax_scale.main(argv) == 2 and out.read_text() == bad
 
 
 def test_brax_scale_steps_and_configs():
