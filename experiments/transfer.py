@@ -23,8 +23,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from experiments.mujoco_1m import (RowShape, config_record, cut_off, early_final_step, extension, failed, final_returns,
-                                   first_seed_refused, fmt, init_record, mean_curve, mean_se, merge_files,
+from experiments.mujoco_1m import (RowShape, config_record, cut_off, device_class, early_final_step, extension, failed,
+                                   final_returns, first_seed_refused, fmt, init_record, mean_curve, mean_se, merge_files,
                                    o2v_init_of, print_todo, protocol_envs, provenance_record, put_row, seed_shortfall,
                                    stale_fields, train_or_resume, up_to_date, write_record, write_section)
 
@@ -82,7 +82,7 @@ def device_tag(device: str) -> str:
     """'' for CPU rows, '@gpu' for accelerator rows: the two run different envs-per-seed splits
     of the same protocol (64 x 128 on a CPU, 256 x 32 on a GPU) and different seed counts, so
     both stay in the file side by side instead of one replacing the other."""
-    return "" if device.lower() == "cpu" else "@gpu"
+    return "" if device_class(device) == "cpu" else "@gpu"
 
 
 def row_key(pair: str, algo: str, tag: str, device: str) -> str:
