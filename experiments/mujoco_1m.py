@@ -340,7 +340,7 @@ def retire_replaced(pairs: dict, ablations: dict, key: str, row: dict) -> None:
         return
     init = o2v_init_of(old)
     other_init = init is not None and init != o2v_init_of(row)
-    other_device = "device" in row and device_class(old["device"]) != device_class(row["device"])
+    other_device = device_class(old["device"]) != device_class(row["device"])
     if not (other_init or other_device):
         return
     moved = dict(old)
