@@ -602,15 +602,34 @@ def extension(row: dict, seeds: int, why: list[str]) -> dict:
     return {"first_seed": row["seeds"]} if len(shortfall) == 1 and why == shortfall else {}
 
 
-def first_seed_refused(table: dict, keys, first: int) -> bool:
-    """Whether a call for seeds `first`.. (`--first-seed`) must stop before any training (one error
-    line) because a row of `keys` in `table` is one it cannot extend (put_row's test), this
+def first_seed_refused(table: dict, wanted, first: int, device: str) -> bool:
+    """Whether a call for seeds `first`.. (`--first-seed`) on `device` must stop before any training
+    (one error line per row) because a row it would extend is one extend_row refuses: of another
+    seed count, device, config, envs or steps. `wanted` is (key, config) per row of the call, this
     script's or experiments/transfer.py's."""
-    short = [k for k in keys if first and extends(table.get(k), first, alone_ok=True)
-             and not_extendable(k, table[k], first)]
-    for k in short:
-        print(f"error: --first-seed {first}: {not_extendable(k, table[k], first)}", file=sys.stderr)
-    return bool(short)
+    why = [extend_refusal(key, table.get(key), config, first, device) for key, config in wanted
+           if first and extends(table.get(key), first, alone_ok=True)]
+    for line in filter(None, why):
+        print(f"error: --first-seed {first}: {line}", file=sys.stderr)
+    return any(why)
+
+
+def extend_refusal(key: str, old: dict | None, config, first: int, device: str) -> str:
+    """Why the row of seeds `first`.. that `config` trains on `device` could not extend `old` ('' if
+    it can): the test extend_row makes after the training, made before it."""
+    why = not_extendable(key, old, first)
+    if why:
+        return why
+    if old.get("device") != device:
+        return (f"{key}: its row of {first} seeds ran on {old.get('device')} and this call runs on {device}; "
+                f"a row's seeds share one device, so run seeds {first}.. there (or all the seeds here)")
+    base = replace(config, num_seeds=first, first_seed=0)
+    stale = stale_fields(old, base)
+    if stale:
+        return f"{key}: its row of {first} seeds trained another config (it differs in {', '.join(stale)})"
+    if not up_to_date(old, base, device):
+        return f"{key}: its row of {first} seeds ran other envs per seed or steps than this call"
+    return ""
 
 
 def retire_refused(record: dict, args, device: str) -> bool:
@@ -972,7 +991,8 @@ def main(argv=None) -> int:
     from o2v_jax.run import NonFiniteError, RunInterrupted
 
     table = record.setdefault("ablations", {}) if changes else record["pairs"]
-    if first_seed_refused(table, [pair_key(t, a, changes) for t in args.tasks for a in args.algos], args.first_seed):
+    wanted = [(pair_key(t, a, changes), pair_config(t, a, args)) for t in args.tasks for a in args.algos]
+    if first_seed_refused(table, wanted, args.first_seed, device):
         return 2
     if not changes and retire_refused(record, args, device):
         return 2

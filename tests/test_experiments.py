@@ -677,6 +677,22 @@ def test_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_path, monke
     main.write_text(json.dumps({"pairs": {"hopper/ppo": dict(early, first_seed=1)}, "param_counts": {}}))
     assert mujoco_1m.main(argv + ["--first-seed", "2", "--seeds", "2"]) == 2
     assert "the results have a row of 2 seeds from seed 1" in capsys.readouterr().err
+    # a row that ran on another device, or trained another config, fails extend_row after training: refused before
+    # (the GPU's protocol row is 256 envs per seed, so it holds the key a CPU call of 64 extends)
+    gpu = dict(early, device="NVIDIA H200", num_envs=256)
+    for base, message in [(gpu, "its row of 2 seeds ran on NVIDIA H200 and this call runs on cpu"),
+                          (dict(early, config=dict(early["config"], hparams=lr["config"]["hparams"])),
+                           "trained another config (it differs in "
+                                                             "hparams.learning_rate)")]:
+        main.write_text(json.dumps({"pairs": {"hopper/ppo": base}, "param_counts": {}}))
+        assert mujoco_1m.main(argv + ["--first-seed", "2", "--seeds", "2"]) == 2
+        assert message in capsys.readouterr().err
+        assert json.loads(main.read_text())["pairs"]["hopper/ppo"] == base
+    # the commonest case: seeds 5.. on an H100 for a row an H200 ran
+    config = mujoco_1m.pair_config("hopper", "ppo", argparse.Namespace(num_envs=64, seeds=2, first_seed=2, steps=10 ** 6,
+                                                                      set=[]))
+    assert "ran on NVIDIA H200" in mujoco_1m.extend_refusal("k", gpu, config, 2, "NVIDIA H100 80GB HBM3")
+    assert mujoco_1m.extend_refusal("k", early, config, 2, "cpu") == ""
 
 
 def test_transfer_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_path, monkeypatch, capsys):
@@ -740,6 +756,13 @@ def test_transfer_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_pa
     main.write_text(json.dumps({"pairs": {"fish/ppo": early}}))
     assert transfer.main(argv) == 0  # extends the row in --out
     assert json.loads(main.read_text())["pairs"]["fish/ppo"]["task1_return"] == [0.0, 1.0, 2.0, 3.0]
+    # nor one that switched task at another step (extend_row's curve test, made before training; a GPU's row is
+    # keyed `@gpu`, so another device's row meets the check only GPU to GPU, as mujoco_1m's test checks)
+    monkeypatch.setattr(transfer, "run_pair", lambda *a: pytest.fail("must not train"))
+    base = dict(early, steps_per_task=2 * early["steps_per_task"])
+    main.write_text(json.dumps({"pairs": {"fish/ppo": base}}))
+    assert transfer.main(argv) == 2
+    assert "fish/ppo: its row of 2 seeds ran other envs per seed or steps" in capsys.readouterr().err
 
 
 def test_ablation_base_is_the_row_it_changed_one_thing_of():
