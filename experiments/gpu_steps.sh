@@ -26,11 +26,12 @@ case "$STEP:$DEV" in
   hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppoc} ;;
   # issue 6's Brax-scale rows (never run: until session 52 this step waited for an H100). A record is one device's,
   # so it is seeded from the committed one only where that ran on this GPU (its runs at the same steps are skipped);
-  # otherwise $OUT's is a new device's record. Copy $OUT's file back
+  # otherwise $OUT's is a new device's record. Copy $OUT's file back. O2V and Brax's PPO first, so that a run cut
+  # by the time limit loses our ppo (which the parity benchmark measures against Brax's already), not the comparison
   bs:*)
     R=experiments/results/brax_scale.json
     [ -f $R ] && python -c "import json,sys; sys.exit(json.load(open('$R')).get('device') != '$DEV')" && cp $R $OUT/
-    timeout ${T:-560} python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v ppo brax} --out $OUT/brax_scale.json ;;
+    timeout ${T:-560} python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v brax ppo} --out $OUT/brax_scale.json ;;
   # `python -m experiments.transfer --todo --device gpu` lists the rows left (all six pairs x o2v ppo dac since the
   # stagger; session 51's cheetah and fish ppo rows are unstaggered); 2M-step pairs took 90-270 s (cheetah o2v 264 s,
   # cheetah's three 582 s in one call, DAC cut at 1M), so two fit a call:
