@@ -576,7 +576,7 @@ def seeds_from(row: dict) -> str:
 
 def not_extendable(key: str, old: dict | None, first: int) -> str:
     """Why seeds first.. cannot extend `old` ('' if they can): it must be a row of exactly
-    `first` seeds from seed 0. The one test for extend_row and main's check before training."""
+    `first` seeds from seed 0. extend_row's first test, and extend_refusal's (main's before training)."""
     if old is not None and old["seeds"] == first and not old.get("first_seed", 0):
         if "config" not in old:
             return (f"{key}: its row of {first} seeds records no config (written before session 22), so seeds "

@@ -339,7 +339,7 @@ def main(argv=None) -> int:
             return config, row_key(pair, algo, tag, device)
 
         # a row that --first-seed cannot extend is an error now, not after the training
-        wanted = [key_of(pair, algo)[::-1] for pair in args.pairs for algo in args.algos]
+        wanted = [(key, config) for config, key in (key_of(pair, algo) for pair in args.pairs for algo in args.algos)]
         if first_seed_refused(record["pairs"], wanted, args.first_seed, device):
             return 2
         for pair in args.pairs:
