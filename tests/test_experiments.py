@@ -682,8 +682,7 @@ def test_first_seed_rows_extend_the_row_of_the_seeds_before_them(tmp_path, monke
     gpu = dict(early, device="NVIDIA H200", num_envs=256)
     for base, message in [(gpu, "its row of 2 seeds ran on NVIDIA H200 and this call runs on cpu"),
                           (dict(early, config=dict(early["config"], hparams=lr["config"]["hparams"])),
-                           "trained another config (it differs in "
-                                                             "hparams.learning_rate)")]:
+                           "trained another config (it differs in hparams.learning_rate)")]:
         main.write_text(json.dumps({"pairs": {"hopper/ppo": base}, "param_counts": {}}))
         assert mujoco_1m.main(argv + ["--first-seed", "2", "--seeds", "2"]) == 2
         assert message in capsys.readouterr().err
