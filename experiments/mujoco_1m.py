@@ -814,7 +814,9 @@ def report(record: dict, readme: Path, plots_dir: Path) -> None:
     if any(o2v_init_of(r) == "lecun_normal" for r in record["pairs"].values()):
         lines += ["", "† O2V with Flax's LeCun-normal head init, the default before session 21 (now the "
                   "baselines' orthogonal init, `o2v_init`); a rerun of the protocol replaces these rows."]
-    if any(early_mark(s) for row in summary.values() for s in row.values()):
+    # The ablations table below marks its early rows too, so the key must stay while any of them does.
+    if (any(early_mark(s) for row in summary.values() for s in row.values())
+            or any(early_mark(early_of(r)) for r in record.get("ablations", {}).values())):
         lines += ["", "@S: no episode ended in the row's last 10% of steps, so its final return is that of the episodes "
                   "that ended at step S (with 256 envs per seed every 1,000-step episode ends on the same step, "
                   "every ~262k steps); set it beside another row at that step (the curves), not beside a final "

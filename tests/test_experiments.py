@@ -65,6 +65,16 @@ def test_both_tables_mark_a_return_taken_before_its_window_and_a_ratio_across_st
     assert "| swimmer | 30.0 ± — (1) @786k | 20.0 ± — (1) @786k |  |  |  | 1.50 | 1.42 | cpu |" in text
     assert "@S: no episode ended in the row's last 10% of steps" in text
 
+    # Once the main table has no early row, an early ablation still needs the key to its mark.
+    for key in ("halfcheetah/ppo", "swimmer/o2v", "swimmer/ppo"):
+        record["pairs"][key]["curve"] = late
+    record["ablations"] = {"halfcheetah/o2v device=cpu": _row("halfcheetah", "o2v", [900.0], curve=early,
+                                                                 o2v_init="orthogonal")}
+    mujoco_1m.report(record, readme, tmp_path)
+    text = readme.read_text()
+    assert "| halfcheetah/o2v device=cpu | 900.0 ± — (1) @786k |" in text
+    assert "@S: no episode ended in the row's last 10% of steps" in text
+
     switch = 1048576
     row = {"pair": "cheetah", "algo": "dac", "freeze_embeddings": False, "seeds": 1, "steps_per_task": switch,
            "task1_return": [300.0], "task2_return": [150.0]}
