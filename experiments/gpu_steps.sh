@@ -1,5 +1,5 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else hsu ppoc.
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else hc ppoc.
 # Since session 51 the GPU protocol staggers episode starts (presets.paper), so that a GPU row's final return
 # comes from its last 10% as a CPU row's does; every GPU row before it is stale (`--todo` lists them).
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
@@ -17,14 +17,13 @@ case "$STEP:$DEV" in
   auto:*H100*|parity:*)
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds ${SEEDS:-3} --only ours --out $OUT/brax_parity.json ;;
-  # one (task, agent) of issue 6 per call, staggered. Session 52 (H200) reran halfcheetah's PPO and DAC (its O2V,
-  # PPOC and AHP rows are the CPU's; 176-186 s) and humanoidstandup's O2V, PPO and DAC (324-370 s); left:
-  # humanoidstandup's PPOC and AHP (unstaggered in session 51, 336-338 s each); then `hc o2v`, `hc ppoc`, `hc ahp`
-  # put halfcheetah's whole row on the GPU (--merge moves each CPU row it replaces to `halfcheetah/ALGO device=cpu`)
-  auto:*) m1m hsu --tasks humanoidstandup --algos ppoc ;;   # then hsu ahp
+  # one (task, agent) of issue 6 per call, staggered. Sessions 52 and 54 (H200) ran humanoidstandup's five
+  # (324-370 s) and halfcheetah's O2V, PPO and DAC (176-215 s); left: `hc ppoc`, `hc ahp` (CPU rows now), which put
+  # halfcheetah's whole row on the GPU (--merge moves each CPU row it replaces to `halfcheetah/ALGO device=cpu`)
+  auto:*) m1m hc --tasks halfcheetah --algos ppoc ;;   # then hc ahp
   hc:*) m1m hc --tasks halfcheetah --algos ${2:-ppo} ;;
   hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppoc} ;;
-  # issue 6's Brax-scale rows (never run: until session 52 this step waited for an H100). A record is one device's,
+  # issue 6's Brax-scale rows (ant: session 54, H200, 487 s for all three). A record is one device's,
   # so it is seeded from the committed one only where that ran on this GPU (its runs at the same steps are skipped);
   # otherwise $OUT's is a new device's record. Copy $OUT's file back. O2V and Brax's PPO first, so that a run cut
   # by the time limit loses our ppo (which the parity benchmark measures against Brax's already), not the comparison
