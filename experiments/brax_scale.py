@@ -4,7 +4,7 @@ millions of steps, for o2v, our ppo and Brax's own PPO.
     python -m experiments.brax_scale                                  # all envs x algos, 1 seed
     python -m experiments.brax_scale --envs ant --algos o2v brax --seeds 3
     python -m experiments.brax_scale --steps halfcheetah=10000000     # another budget for one env
-    python -m experiments.brax_scale --report                         # README table from the JSON
+    python -m experiments.brax_scale --report                         # README table and curves from the JSON
 
 Settings come from one place, `o2v_jax.presets`: our ppo is `--preset brax` (Brax's networks and
 its published per-task PPO settings), Brax's trainer gets the same settings translated by
@@ -99,7 +99,47 @@ def save(record: dict, path: Path) -> None:
     path.write_text(json.dumps(record, indent=1))
 
 
-def report(record: dict, readme: Path) -> None:
+def curve_means(seeds: dict) -> tuple[list, list]:
+    """(steps, mean eval return over seeds) at each log point the seeds share. The seeds of one
+    (env, algo) run one config, so their points fall on the same steps; a seed cut short
+    shortens the curve to its length rather than averaging fewer seeds at the end."""
+    curves = [r["curve"] for r in seeds.values()]
+    n = min(len(c) for c in curves)
+    steps = [curves[0][i]["step"] for i in range(n)]
+    return steps, [float(np.mean([c[i]["eval_return"] for c in curves])) for i in range(n)]
+
+
+def plot_curves(record: dict, path: Path) -> bool:
+    """Eval return against env steps, one panel per env, one line per algo; False without matplotlib."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    envs = [e for e in ENVS if record.get("results", {}).get(e)]
+    if not envs:
+        return False
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 3.4), squeeze=False)
+    labels = {"o2v": "O2V", "ppo": "PPO (ours)", "brax": "Brax PPO"}
+    for ax, env in zip(axes[0], envs):
+        for algo in ALGOS:
+            seeds = record["results"][env].get(algo)
+            if seeds:
+                steps, means = curve_means(seeds)
+                ax.plot(np.array(steps) / 1e6, means, marker=".", label=f"{labels[algo]} ({len(seeds)})")
+        ax.set(title=env, xlabel="env steps (M)", ylabel="eval return")
+        ax.legend(fontsize=8)
+    fig.suptitle(f"Brax scale, {record.get('device', '?')}: mean over seeds (n)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
+
+
+def report(record: dict, readme: Path, plots_dir: Path | None = None) -> None:
     lines = [f"Device: {record['device']}. Final = stochastic eval return (128 episodes) at the end, "
              "mean ± s.e. over seeds (n); SPS = steady training env steps per second.", "",
              "| env | steps | o2v | ppo (ours) | Brax PPO | o2v SPS | ppo SPS | Brax SPS |", "|---|---|---|---|---|---|---|---|"]
@@ -110,6 +150,8 @@ def report(record: dict, readme: Path) -> None:
         row = [algos.get(a) for a in ("o2v", "ppo", "brax")]
         lines.append(f"| {env} | {record['steps'][env]:,} | " + " | ".join(map(score, row)) + " | "
                      + " | ".join(map(speed, row)) + " |")
+    if plots_dir is not None and plot_curves(record, plots_dir / "brax_scale_curves.png"):
+        lines += ["", "![eval return against steps, mean over seeds](results/brax_scale_curves.png)"]
     start, end = "<!-- RESULTS:brax_scale -->", "<!-- /RESULTS:brax_scale -->"
     text = readme.read_text()
     if start not in text:
@@ -139,7 +181,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     out = Path(args.out)
     if args.report:
-        report(json.loads(out.read_text()), HERE / "README.md")
+        report(json.loads(out.read_text()), HERE / "README.md", HERE / "results")
         return 0
     try:
         steps = parse_steps(args.steps)

@@ -158,6 +158,15 @@ def test_brax_scale_report_table(tmp_path):
     text = readme.read_text()
     assert "| ant | 60 | 2000 ± 1000 (2) |  | 4000 (1) | 6 |  | 900,000 |" in text
     assert text.startswith("head\n") and text.endswith("tail\n") and "old" not in text
+    assert "brax_scale_curves.png" not in text  # no plots_dir, no plot
+
+    # the curve is the seeds' mean at each shared point; a seed cut short shortens it
+    short = {"curve": [{"step": 0, "eval_return": 4.0}]}
+    assert brax_scale.curve_means(results["ant"]["o2v"]) == ([0, 10], [0.0, 2000.0])
+    assert brax_scale.curve_means({"a": _run(1000.0, 1.0), "b": short}) == ([0], [2.0])
+    brax_scale.report(record, readme, tmp_path / "plots")
+    assert (tmp_path / "plots" / "brax_scale_curves.png").stat().st_size > 1000
+    assert "![eval return against steps, mean over seeds](results/brax_scale_curves.png)" in readme.read_text()
 
 
 def test_mujoco_1m_report_names_each_tasks_device(tmp_path):
