@@ -272,6 +272,11 @@ def load_earlier(out: Path, record: dict) -> dict | None:
     return results
 
 
+def has_diagnostics(run: dict) -> bool:
+    """Whether a run's eval points after the first carry its training diagnostics (`train`)."""
+    return all("train" in point for point in run["curve"][1:])
+
+
 def same_program(old: dict | None, new: dict) -> bool:
     """Whether an earlier run's config `old` trains what `new` does. A field `old` lacks was
     added to TrainConfig after it ran, with a default that keeps the earlier program, so it
@@ -315,6 +320,9 @@ def build_args(argv=None) -> argparse.Namespace:
     p.add_argument("--eval-envs", type=int, default=128)
     p.add_argument("--episode-length", type=int, default=1000)
     p.add_argument("--only", choices=("ours", "brax"), default=None, help="run one trainer only")
+    p.add_argument("--rerun-undiagnosed", action="store_true",
+                   help="run again a seed already there whose curve has no training diagnostics (Brax's runs "
+                        "before session 15); the old run moves to the record's superseded list")
     p.add_argument("--ours-set", action="append", default=[], metavar="FIELD=VALUE",
                    help="change one TrainConfig field of ours (repeatable), e.g. kernel_init=orthogonal")
     p.add_argument("--out", default="benchmarks/results/brax_parity.json")
@@ -357,8 +365,15 @@ def main(argv=None) -> int:
     results = record["results"]
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         for who, fn in (("ours", run_ours), ("brax", run_brax)):
-            if args.only not in (None, who) or f"seed_{seed}" in results[who]:
+            if args.only not in (None, who):
                 continue
+            old = results[who].get(f"seed_{seed}")
+            if old is not None:
+                if not (args.rerun_undiagnosed and not has_diagnostics(old)):
+                    continue
+                # kept, not dropped: its curve is still the record of what that run reached
+                record.setdefault("superseded", []).append(
+                    {"reason": "no training diagnostics", who: {f"seed_{seed}": old}})
             r = fn(args, seed)
             results[who][f"seed_{seed}"] = r
             print(f"{who} seed {seed}: final eval return {r['curve'][-1]['eval_return']:.1f}, "

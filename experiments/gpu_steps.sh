@@ -17,6 +17,11 @@ case "$STEP:$DEV" in
   auto:*H100*|parity:*)
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds ${SEEDS:-3} --only ours --out $OUT/brax_parity.json ;;
+  # issue 3: Brax's three seeds again, now with their training diagnostics beside ours' (~560 s; the record is an H100's)
+  pbrax:*H100*)
+    [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
+    timeout ${T:-545} python -m benchmarks.brax_parity --seeds 3 --only brax --rerun-undiagnosed --out $OUT/brax_parity.json ;;
+  pbrax:*) echo "pbrax extends the parity record of an H100; this is $DEV"; exit 2 ;;
   # one (task, agent) of issue 6 per call, staggered. Sessions 52 and 54 (H200) ran humanoidstandup's five
   # (324-370 s) and halfcheetah's O2V, PPO and DAC (176-215 s); left: `hc ppoc`, `hc ahp` (CPU rows now), which put
   # halfcheetah's whole row on the GPU (--merge moves each CPU row it replaces to `halfcheetah/ALGO device=cpu`)

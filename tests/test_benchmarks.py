@@ -142,6 +142,17 @@ def test_parity_runs_the_seeds_from_first_seed_and_skips_those_it_has(monkeypatc
     assert brax_parity.main(small + ["--first-seed", "2", "--seeds", "3"]) == 0
     assert calls == [("ours", 4), ("brax", 4)]
     assert sorted(json.loads(out.read_text())["results"]["brax"]) == ["seed_2", "seed_3", "seed_4"]
+    # --rerun-undiagnosed runs again only the seeds whose curves lack `train`, keeping the old runs
+    record = json.loads(out.read_text())
+    record["results"]["brax"]["seed_3"]["curve"][1]["train"] = {"action_std": 0.5}
+    out.write_text(json.dumps(record))
+    calls.clear()
+    assert brax_parity.main(small + ["--first-seed", "2", "--seeds", "3", "--only", "brax",
+                                     "--rerun-undiagnosed"]) == 0
+    assert calls == [("brax", 2), ("brax", 4)]
+    superseded = json.loads(out.read_text())["superseded"]
+    assert [sorted(e["brax"]) for e in superseded] == [["seed_2"], ["seed_4"]]
+    assert all(e["reason"] == "no training diagnostics" for e in superseded)
     assert brax_parity.main(small + ["--seeds", "0"]) == 2
     assert "--seeds must be >= 1" in capsys.readouterr().err
     assert brax_parity.main(small + ["--first-seed", "-1"]) == 2
