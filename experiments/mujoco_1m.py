@@ -310,7 +310,8 @@ def ablation_base(record: dict, row: dict) -> dict | None:
     itself an ablation, where there is one; else an ablation with one change fewer (so
     `... num_envs=256 solver_ls_iterations=8` sits beside `... solver_ls_iterations=8`);
     else the task's protocol row (None where neither exists). Of these, the first on the row's
-    own device, where one is: a CPU row beside a CPU row, not the GPU's row of its init."""
+    own device, where one is: a CPU row beside a CPU row, not the GPU's row of its init. Once the
+    protocol row has moved to the other device, its old row (`... device=cpu`) is the base on this one."""
     changes = list(row_changes(row))
     ablations = record.get("ablations", {})
     inits, candidates = init_changes(changes), []
@@ -319,6 +320,9 @@ def ablation_base(record: dict, row: dict) -> dict | None:
     if len(changes) > 1:
         candidates += [ablations.get(pair_key(row["task"], row["algo"], tuple(c for c in changes if c != dropped)))
                        for dropped in changes]
+    aside = (f"device={device_class(row.get('device', ''))}",)
+    if not set(aside) <= set(changes):
+        candidates.append(ablations.get(pair_key(row["task"], row["algo"], aside)))
     candidates = [c for c in candidates + [record["pairs"].get(pair_key(row["task"], row["algo"]))] if c is not None]
     same_device = [c for c in candidates if c.get("device") == row.get("device")]
     return (same_device or candidates or [None])[0]

@@ -1024,6 +1024,23 @@ def test_an_ablation_sits_beside_a_row_of_its_own_device_where_there_is_one():
     assert ablation_base(record, gpu_lecun) is record["pairs"]["humanoidstandup/o2v"]
 
 
+def test_a_cpu_ablation_sits_beside_the_cpu_row_its_gpu_replacement_moved_aside():
+    """Once a task's protocol row is the GPU's, its CPU ablations compare with the CPU protocol row
+    (now `task/algo device=cpu`), not across devices; the aside row itself is set beside the GPU row."""
+    from experiments.mujoco_1m import ablation_base
+
+    cpu_row = dict(_row("halfcheetah", "o2v", [2756.0]), other_device=True)
+    capped = _row("halfcheetah", "o2v", [2631.0], set=["solver_ls_iterations=8"])
+    gpu_lecun = _row("halfcheetah", "o2v", [2139.0], device="NVIDIA H200", set=["o2v_init=lecun_normal"])
+    record = {"pairs": {"halfcheetah/o2v": _row("halfcheetah", "o2v", [3888.0], device="NVIDIA H200")},
+              "ablations": {"halfcheetah/o2v device=cpu": cpu_row,
+                            "halfcheetah/o2v solver_ls_iterations=8": capped,
+                            "halfcheetah/o2v o2v_init=lecun_normal": gpu_lecun}}
+    assert ablation_base(record, capped) is cpu_row
+    assert ablation_base(record, cpu_row) is record["pairs"]["halfcheetah/o2v"]
+    assert ablation_base(record, gpu_lecun) is record["pairs"]["halfcheetah/o2v"]  # no GPU row aside
+
+
 def test_a_row_without_a_recorded_config_is_rerun_whole_not_extended(tmp_path, capsys):
     """A 5-seed row from before rows recorded their config (sessions 1-21) cannot be shown to
     train what seeds 5.. would, so `--todo` lists it for all ten seeds afresh, and `--first-seed 5`
