@@ -1,5 +1,5 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else hc ppoc.
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else hc "ppoc ahp".
 # Since session 51 the GPU protocol staggers episode starts (presets.paper), so that a GPU row's final return
 # comes from its last 10% as a CPU row's does; every GPU row before it is stale (`--todo` lists them).
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
@@ -25,7 +25,7 @@ case "$STEP:$DEV" in
   # one (task, agent) of issue 6 per call, staggered. Sessions 52 and 54 (H200) ran humanoidstandup's five
   # (324-370 s) and halfcheetah's O2V, PPO and DAC (176-215 s); left: `hc ppoc`, `hc ahp` (CPU rows now), which put
   # halfcheetah's whole row on the GPU (--merge moves each CPU row it replaces to `halfcheetah/ALGO device=cpu`)
-  auto:*) m1m hc --tasks halfcheetah --algos ppoc ;;   # then hc ahp
+  auto:*) m1m hc --tasks halfcheetah --algos ppoc ahp ;;   # ~200 s each, saved after each
   hc:*) m1m hc --tasks halfcheetah --algos ${2:-ppo} ;;
   hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppoc} ;;
   # issue 6's Brax-scale rows (ant: session 54, H200, 487 s for all three). A record is one device's,
