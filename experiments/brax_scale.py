@@ -150,6 +150,11 @@ def report(record: dict, readme: Path, plots_dir: Path | None = None) -> None:
         row = [algos.get(a) for a in ("o2v", "ppo", "brax")]
         lines.append(f"| {env} | {record['steps'][env]:,} | " + " | ".join(map(score, row)) + " | "
                      + " | ".join(map(speed, row)) + " |")
+    # Each trainer rounds the budget up to whole iterations of its own size, so say where each stopped.
+    ends = [f"{env} {algo} {seeds[min(seeds)]['curve'][-1]['step'] / 1e6:.1f}M"
+            for env, algos in record.get("results", {}).items() for algo, seeds in algos.items() if seeds]
+    if ends:
+        lines += ["", "Last eval (seed 0's step; the budget rounded up to whole iterations): " + ", ".join(ends) + "."]
     if plots_dir is not None and plot_curves(record, plots_dir / "brax_scale_curves.png"):
         lines += ["", "![eval return against steps, mean over seeds](results/brax_scale_curves.png)"]
     start, end = "<!-- RESULTS:brax_scale -->", "<!-- /RESULTS:brax_scale -->"

@@ -159,6 +159,7 @@ def test_brax_scale_report_table(tmp_path):
     assert "| ant | 60 | 2000 ± 1000 (2) |  | 4000 (1) | 6 |  | 900,000 |" in text
     assert text.startswith("head\n") and text.endswith("tail\n") and "old" not in text
     assert "brax_scale_curves.png" not in text  # no plots_dir, no plot
+    assert "Last eval (seed 0's step; the budget rounded up to whole iterations): ant o2v 0.0M, ant brax 0.0M." in text
 
     # the curve is the seeds' mean at each shared point; a seed cut short shortens it
     short = {"curve": [{"step": 0, "eval_return": 4.0}]}
