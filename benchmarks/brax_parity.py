@@ -369,7 +369,7 @@ def main(argv=None) -> int:
                 continue
             old = results[who].get(f"seed_{seed}")
             if old is not None:
-                if not (args.rerun_undiagnosed and not has_diagnostics(old)):
+                if has_diagnostics(old) or not args.rerun_undiagnosed:
                     continue
                 # kept, not dropped: its curve is still the record of what that run reached
                 record.setdefault("superseded", []).append(

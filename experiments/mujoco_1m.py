@@ -320,9 +320,9 @@ def ablation_base(record: dict, row: dict) -> dict | None:
     if len(changes) > 1:
         candidates += [ablations.get(pair_key(row["task"], row["algo"], tuple(c for c in changes if c != dropped)))
                        for dropped in changes]
-    aside = (f"device={device_class(row.get('device', ''))}",)
-    if not set(aside) <= set(changes):
-        candidates.append(ablations.get(pair_key(row["task"], row["algo"], aside)))
+    aside = f"device={device_class(row.get('device', ''))}"
+    if aside not in changes:
+        candidates.append(ablations.get(pair_key(row["task"], row["algo"], (aside,))))
     candidates = [c for c in candidates + [record["pairs"].get(pair_key(row["task"], row["algo"]))] if c is not None]
     same_device = [c for c in candidates if c.get("device") == row.get("device")]
     return (same_device or candidates or [None])[0]
