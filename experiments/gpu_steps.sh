@@ -1,5 +1,5 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 3 on an H100, else hc "ppoc ahp".
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: pbrax (issue 3) on an H100, else hc "ppoc ahp".
 # Since session 51 the GPU protocol staggers episode starts (presets.paper), so that a GPU row's final return
 # comes from its last 10% as a CPU row's does; every GPU row before it is stale (`--todo` lists them).
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
@@ -14,11 +14,12 @@ STEP=${1:-auto}
 m1m() { timeout ${T:-540} python -m experiments.mujoco_1m --seeds 10 --out $OUT/$1.json --runs-dir /tmp/runs "${@:2}"; r=$?
         for d in /tmp/runs/*/; do n=$(basename "$d"); [ -f "$d/metrics.jsonl" ] && cp "$d/metrics.jsonl" "$OUT/$n.metrics.jsonl"; done; return $r; }
 case "$STEP:$DEV" in
-  auto:*H100*|parity:*)
+  # our three parity seeds are in the record, so `parity` only runs seeds past them (SEEDS=4 for a fourth)
+  parity:*)
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds ${SEEDS:-3} --only ours --out $OUT/brax_parity.json ;;
   # issue 3: Brax's three seeds again, now with their training diagnostics beside ours' (~560 s; the record is an H100's)
-  pbrax:*H100*)
+  auto:*H100*|pbrax:*H100*)
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds 3 --only brax --rerun-undiagnosed --out $OUT/brax_parity.json ;;
   pbrax:*) echo "pbrax extends the parity record of an H100; this is $DEV"; exit 2 ;;
