@@ -1,5 +1,5 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: pbrax (issue 3) on an H100, else hc "ppoc ahp".
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: pbrax (issue 3) on an H100, else bs halfcheetah.
 # Since session 51 the GPU protocol staggers episode starts (presets.paper), so that a GPU row's final return
 # comes from its last 10% as a CPU row's does; every GPU row before it is stale (`--todo` lists them).
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
@@ -23,22 +23,23 @@ case "$STEP:$DEV" in
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds 3 --only brax --rerun-undiagnosed --out $OUT/brax_parity.json ;;
   pbrax:*) echo "pbrax extends the parity record of an H100; this is $DEV"; exit 2 ;;
-  # one (task, agent) of issue 6 per call, staggered. Sessions 52 and 54 (H200) ran humanoidstandup's five
-  # (324-370 s) and halfcheetah's O2V, PPO and DAC (176-215 s); left: `hc ppoc`, `hc ahp` (CPU rows now), which put
-  # halfcheetah's whole row on the GPU (--merge moves each CPU row it replaces to `halfcheetah/ALGO device=cpu`)
-  auto:*) m1m hc --tasks halfcheetah --algos ppoc ahp ;;   # ~200 s each, saved after each
+  # one (task, agent) of issue 6 per call, staggered. Sessions 52, 54 and 55 (H200) ran humanoidstandup's five
+  # (324-370 s) and halfcheetah's five (176-215 s each; PPOC and AHP in one call, 395 s); --merge moved each CPU
+  # row it replaced to `halfcheetah/ALGO device=cpu`. $OUT starts empty, so a step reruns its rows from scratch
   hc:*) m1m hc --tasks halfcheetah --algos ${2:-ppo} ;;
   hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppoc} ;;
   # issue 6's Brax-scale rows (ant: session 54, H200, 487 s for all three). A record is one device's,
   # so it is seeded from the committed one only where that ran on this GPU (its runs at the same steps are skipped);
   # otherwise $OUT's is a new device's record. Copy $OUT's file back. O2V and Brax's PPO first, so that a run cut
   # by the time limit loses our ppo (which the parity benchmark measures against Brax's already), not the comparison
-  bs:*)
+  # auto on another GPU: halfcheetah (20M steps, ~25 ms per physics step at 4096 envs: ~120 s of physics per run)
+  bs:*|auto:*)
     R=experiments/results/brax_scale.json
     [ -f $R ] && python -c "import json,sys; sys.exit(json.load(open('$R')).get('device') != '$DEV')" && cp $R $OUT/
-    timeout ${T:-560} python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v brax ppo} --out $OUT/brax_scale.json ;;
+    E=${2:-ant}; [ $STEP = auto ] && E=halfcheetah
+    timeout ${T:-560} python -m experiments.brax_scale --envs $E --algos ${ALGOS:-o2v brax ppo} --out $OUT/brax_scale.json ;;
   # `python -m experiments.transfer --todo --device gpu` lists the rows left (all six pairs x o2v ppo dac since the
-  # stagger; session 51's cheetah and fish ppo rows are unstaggered); 2M-step pairs took 90-270 s (cheetah o2v 264 s,
+  # stagger but fish o2v and dac, session 55, 379 s for both; session 51's cheetah and fish ppo rows are unstaggered); 2M-step pairs took 90-270 s (cheetah o2v 264 s,
   # cheetah's three 582 s in one call, DAC cut at 1M), so two fit a call:
   # on the still-warm machine `ALGOS=dac bash experiments/gpu_steps.sh tr PAIR` resumes a cut pair from /tmp/truns
   # (reacher dac, session 25: $OUT starts empty, so name only the cut agent); ALGOS picks the agents
