@@ -7,9 +7,16 @@
 # on one H100/H200 (halfcheetah O2V 241 s, humanoidstandup O2V 357 s and 388 s), so a humanoidstandup step is one
 # pair, and a warm machine (30 s idle) takes the next step without a new start.
 # Results land in $OUT (merge them here with `--merge FILE`).
-source experiments/gpu_env.sh || exit 1
-DEV=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1); echo "device: $DEV"
-python -m pip list 2>/dev/null | grep -i -E "^(jax|nvidia-cu)" > $OUT/pip-jax.txt
+# DRY_DEV=NAME (with OUT set) prints the step's commands for a GPU of that name and runs none of them: what a call
+# would do on the card it gets, checked here before it spends device time (tests/test_experiments.py).
+if [ -n "$DRY_DEV" ]; then
+  DEV=$DRY_DEV; timeout() { shift; echo "$*"; }
+else
+  source experiments/gpu_env.sh || exit 1
+  DEV=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)
+  python -m pip list 2>/dev/null | grep -i -E "^(jax|nvidia-cu)" > $OUT/pip-jax.txt
+fi
+echo "device: $DEV"
 STEP=${1:-auto}
 m1m() { timeout ${T:-540} python -m experiments.mujoco_1m --seeds 10 --out $OUT/$1.json --runs-dir /tmp/runs "${@:2}"; r=$?
         for d in /tmp/runs/*/; do n=$(basename "$d"); [ -f "$d/metrics.jsonl" ] && cp "$d/metrics.jsonl" "$OUT/$n.metrics.jsonl"; done; return $r; }

@@ -1140,3 +1140,59 @@ def test_a_protocol_row_of_the_other_device_kind_moves_aside_not_away(tmp_path, 
     before = here.read_text()
     assert mujoco_1m.main(argv) == 2 and dirs == ["hopper-ppo"]
     assert "holds a row already" in capsys.readouterr().err and here.read_text() == before
+
+
+def run_gpu_steps(tmp_path, device: str, *step: str):
+    """experiments/gpu_steps.sh in its dry mode: the commands a call would run on a GPU named `device`."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir(exist_ok=True)
+    if not (bin_dir / "python").exists():  # the script says `python`, which a bare machine may lack
+        (bin_dir / "python").symlink_to(sys.executable)
+    out = tmp_path / device.replace(" ", "_")
+    out.mkdir(exist_ok=True)
+    env = {**os.environ, "OUT": str(out), "DRY_DEV": device, "PATH": f"{bin_dir}:{os.environ['PATH']}"}
+    done = subprocess.run(["bash", "experiments/gpu_steps.sh", *step], cwd=repo, env=env,
+                          capture_output=True, text=True, timeout=60)
+    return done, out, repo
+
+
+def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
+    from benchmarks.brax_parity import has_diagnostics
+
+    h100, _, repo = run_gpu_steps(tmp_path, "NVIDIA H100 80GB HBM3", "auto")
+    assert h100.returncode == 0, h100.stderr
+    assert "benchmarks.brax_parity --seeds 3 --only brax --rerun-undiagnosed" in h100.stdout
+    # the step is only worth a call while the H100 record has Brax seeds without diagnostics: once they are
+    # rerun, `auto` there must point at the next H100 step (session 55 found it running seeds all skipped)
+    parity = json.loads((repo / "benchmarks/results/brax_parity.json").read_text())
+    assert parity["device"].startswith("NVIDIA H100")
+    assert any(not has_diagnostics(run) for run in parity["results"]["brax"].values()), \
+        "every Brax parity seed has diagnostics: auto on an H100 would do nothing"
+
+    h200, out, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "auto")
+    assert h200.returncode == 0, h200.stderr
+    assert "experiments.brax_scale --envs halfcheetah --algos o2v brax ppo" in h200.stdout
+    assert "brax_parity" not in h200.stdout
+
+
+def test_gpu_steps_seed_a_record_only_from_one_of_the_same_card(tmp_path):
+    same, out_same, repo = run_gpu_steps(tmp_path, "NVIDIA H200", "bs", "humanoid")
+    record = json.loads((repo / "experiments/results/brax_scale.json").read_text())
+    assert record["device"] == "NVIDIA H200"  # else pick that card's name above
+    other, out_other, _ = run_gpu_steps(tmp_path, "NVIDIA A100-SXM4-80GB", "bs", "humanoid")
+    for done in (same, other):
+        assert done.returncode == 0, done.stderr
+        assert "experiments.brax_scale --envs humanoid" in done.stdout
+    assert json.loads((out_same / "brax_scale.json").read_text()) == record
+    assert not (out_other / "brax_scale.json").exists()
+
+    refused, _, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "pbrax")
+    assert refused.returncode == 2 and "parity record of an H100" in refused.stdout
+    unknown, _, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "nonsense")
+    assert unknown.returncode == 2 and "unknown step nonsense" in unknown.stdout
