@@ -18,8 +18,10 @@ else
 fi
 echo "device: $DEV"
 STEP=${1:-auto}
+# each run's metrics.jsonl (losses, entropies, option usage per log point) comes back beside the side file
+keep_metrics() { for d in $1/*/; do n=$(basename "$d"); [ -f "$d/metrics.jsonl" ] && cp "$d/metrics.jsonl" "$OUT/$n.metrics.jsonl"; done; return 0; }
 m1m() { timeout ${T:-540} python -m experiments.mujoco_1m --seeds 10 --out $OUT/$1.json --runs-dir /tmp/runs "${@:2}"; r=$?
-        for d in /tmp/runs/*/; do n=$(basename "$d"); [ -f "$d/metrics.jsonl" ] && cp "$d/metrics.jsonl" "$OUT/$n.metrics.jsonl"; done; return $r; }
+        keep_metrics /tmp/runs; return $r; }
 case "$STEP:$DEV" in
   # our three parity seeds are in the record, so `parity` only runs seeds past them (SEEDS=4 for a fourth)
   parity:*)
@@ -50,7 +52,8 @@ case "$STEP:$DEV" in
   # cheetah's three 582 s in one call, DAC cut at 1M), so two fit a call:
   # on the still-warm machine `ALGOS=dac bash experiments/gpu_steps.sh tr PAIR` resumes a cut pair from /tmp/truns
   # (reacher dac, session 25: $OUT starts empty, so name only the cut agent); ALGOS picks the agents
-  tr:*) timeout ${T:-540} python -m experiments.transfer --pairs ${2:-cheetah} --algos ${ALGOS:-o2v dac} --seeds 10 --out $OUT/t.json --runs-dir /tmp/truns ;;
+  tr:*) timeout ${T:-540} python -m experiments.transfer --pairs ${2:-cheetah} --algos ${ALGOS:-o2v dac} --seeds 10 --out $OUT/t.json --runs-dir /tmp/truns
+        keep_metrics /tmp/truns ;;
   flags:*)
     SP=$(python -c "import jaxlib,os;print(os.path.dirname(os.path.dirname(jaxlib.__file__)))")
     for f in $(find $SP/jaxlib $SP/jax_plugins $SP/jax_cuda* -name '*.so*' 2>/dev/null); do strings $f | grep -oE 'xla_gpu_[a-z0-9_]*(split|gemm|autotun|command_buffer)[a-z0-9_]*'; done | sort -u > $OUT/xla_flags.txt; wc -l $OUT/xla_flags.txt
