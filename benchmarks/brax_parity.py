@@ -229,15 +229,18 @@ def write_report(record: dict, out: Path) -> None:
     fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
     for ax, (name, label) in zip(axes.flat, panels):
         for who, color in (("ours", "tab:blue"), ("brax", "tab:orange")):
-            for i, r in enumerate(record["results"][who].values()):
+            labelled = False  # on the first line drawn: a trainer's first seed may lack this diagnostic
+            for r in record["results"][who].values():
                 points = [(p["step"], p[name] if name == "eval_return" else p.get("train", {}).get(name))
                           for p in r["curve"]]
                 points = [(x, y) for x, y in points if y is not None]
                 if points:
-                    ax.plot(*zip(*points), color=color, alpha=0.8, label=f"{who} PPO" if i == 0 else None)
+                    ax.plot(*zip(*points), color=color, alpha=0.8, label=None if labelled else f"{who} PPO")
+                    labelled = True
         ax.set_xlabel("env steps")
         ax.set_ylabel(label)
-        ax.legend()
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend()
     axes.flat[0].set_title(f"{record['env']} on {record['device']}")
     fig.tight_layout()
     fig.savefig(out.with_suffix(".png"), dpi=120)

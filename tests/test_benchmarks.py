@@ -370,3 +370,28 @@ def test_physics_cost_counts_the_envs_whose_state_goes_non_finite():
     poisoned = state.replace(pipeline_state=state.pipeline_state.replace(
         qvel=state.pipeline_state.qvel.at[1, 0].set(jnp.nan)))  # env 1 diverges on its first step
     assert nonfinite_envs(env, poisoned, steps=4) == 1
+
+
+def test_parity_plot_names_a_trainer_whose_first_seed_lacks_a_diagnostic(tmp_path, monkeypatch):
+    """A Brax seed rerun with diagnostics beside an older one without: the diagnostic panel still names Brax."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from benchmarks.brax_parity import save
+
+    point = lambda step, std=None: {"step": step, "eval_return": step / 10,
+                                    **({"train": {"action_std": std}} if std is not None else {})}
+    run = lambda *points: {"curve": list(points), "sps_steady": 10.0}
+    record = {"env": "ant", "steps": 100, "device": "H100", "results": {
+        "ours": {"seed_0": run(point(0, 1.0), point(100, 0.5))},
+        "brax": {"seed_0": run(point(0), point(100)), "seed_1": run(point(0, 1.0), point(100, 0.6))}}}
+    figures = []
+    monkeypatch.setattr(plt, "close", figures.append)  # keep the figure to read its legends
+    save(record, tmp_path / "parity.json")
+    (fig,) = figures
+    legends = {ax.get_ylabel(): [t.get_text() for t in ax.get_legend().get_texts()] for ax in fig.axes}
+    assert legends["eval return"] == ["ours PPO", "brax PPO"]
+    std_panel = [v for k, v in legends.items() if "std" in k]
+    assert std_panel == [["ours PPO", "brax PPO"]]
