@@ -1175,7 +1175,7 @@ def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
     assert any(not has_diagnostics(run) for run in parity["results"]["brax"].values()), \
         "every Brax parity seed has diagnostics: auto on an H100 would do nothing"
 
-    h200, out, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "auto")
+    h200, _, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "auto")
     assert h200.returncode == 0, h200.stderr
     assert "experiments.brax_scale --envs halfcheetah --algos o2v brax ppo" in h200.stdout
     assert "brax_parity" not in h200.stdout
