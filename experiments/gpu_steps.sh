@@ -18,6 +18,12 @@ else
 fi
 echo "device: $DEV"
 STEP=${1:-auto}
+# auto names the next step for the card it got: issue 3's Brax seeds on an H100 (the parity record is an H100's),
+# else issue 6's Brax-scale halfcheetah (20M steps, ~25 ms per physics step at 4096 envs: ~120 s of physics per run)
+if [ "$STEP" = auto ]; then
+  case "$DEV" in *H100*) set -- pbrax ;; *) set -- bs halfcheetah ;; esac
+  STEP=$1; echo "auto: $*"
+fi
 # each run's metrics.jsonl (losses, entropies, option usage per log point) comes back beside the side file
 keep_metrics() { for d in $1/*/; do n=$(basename "$d"); [ -f "$d/metrics.jsonl" ] && cp "$d/metrics.jsonl" "$OUT/$n.metrics.jsonl"; done; return 0; }
 m1m() { timeout ${T:-540} python -m experiments.mujoco_1m --seeds 10 --out $OUT/$1.json --runs-dir /tmp/runs "${@:2}"; r=$?
@@ -28,7 +34,7 @@ case "$STEP:$DEV" in
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds ${SEEDS:-3} --only ours --out $OUT/brax_parity.json ;;
   # issue 3: Brax's three seeds again, now with their training diagnostics beside ours' (~560 s; the record is an H100's)
-  auto:*H100*|pbrax:*H100*)
+  pbrax:*H100*)
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds 3 --only brax --rerun-undiagnosed --out $OUT/brax_parity.json ;;
   pbrax:*) echo "pbrax extends the parity record of an H100; this is $DEV"; exit 2 ;;
@@ -41,12 +47,10 @@ case "$STEP:$DEV" in
   # so it is seeded from the committed one only where that ran on this GPU (its runs at the same steps are skipped);
   # otherwise $OUT's is a new device's record. Copy $OUT's file back. O2V and Brax's PPO first, so that a run cut
   # by the time limit loses our ppo (which the parity benchmark measures against Brax's already), not the comparison
-  # auto on another GPU: halfcheetah (20M steps, ~25 ms per physics step at 4096 envs: ~120 s of physics per run)
-  bs:*|auto:*)
+  bs:*)
     R=experiments/results/brax_scale.json
     [ -f $R ] && python -c "import json,sys; sys.exit(json.load(open('$R')).get('device') != '$DEV')" && cp $R $OUT/
-    E=${2:-ant}; [ $STEP = auto ] && E=halfcheetah
-    timeout ${T:-560} python -m experiments.brax_scale --envs $E --algos ${ALGOS:-o2v brax ppo} --out $OUT/brax_scale.json ;;
+    timeout ${T:-560} python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v brax ppo} --out $OUT/brax_scale.json ;;
   # `python -m experiments.transfer --todo --device gpu` lists the rows left (all six pairs x o2v ppo dac since the
   # stagger but fish o2v and dac, session 55, 379 s for both; session 51's cheetah and fish ppo rows are
   # unstaggered); 2M-step pairs took 90-270 s (cheetah o2v 264 s, cheetah's three 582 s in one call, DAC cut at 1M),
