@@ -9,8 +9,10 @@ under one release are compared with runs under the next. One env, from the reset
 `--steps` uniform random actions (key 1) in one jitted scan; the line printed per env holds the
 summed reward and a SHA-1 of the final observation's bytes, with the package versions. Equal
 digests mean the release steps that env bit for bit on this host (a different host can differ
-in the last bit: XLA compiles for its vector extensions). `--expect` compares with an earlier
-output and exits 1 on any difference.
+in the last bit: XLA compiles for its vector extensions, and 300 steps of a chaotic task make
+that bit a different sum). Each row records its host (o2v_jax.provenance.host), so compare two
+releases on one host. `--expect` compares with an earlier output and exits 1 on any difference;
+where the expected row came from another CPU, the line says so.
 """
 
 import argparse
@@ -26,7 +28,7 @@ def digest(env_name: str, steps: int) -> dict:
     import numpy as np
 
     from o2v_jax.envs.registry import make_env
-    from o2v_jax.provenance import versions
+    from o2v_jax.provenance import host, versions
 
     env = make_env(env_name)
     actions = jax.random.uniform(jax.random.PRNGKey(1), (steps, env.action_size), minval=-1.0, maxval=1.0)
@@ -48,7 +50,19 @@ def digest(env_name: str, steps: int) -> dict:
         "obs_sha1": hashlib.sha1(obs.tobytes()).hexdigest(),
         "finite": bool(np.all(np.isfinite(obs))),
         "versions": versions(),
+        "host": host(),
     }
+
+
+def _host_change(ref: dict, row: dict) -> str:
+    """A note where the expected row ran on another CPU (older rows name none), whose XLA code can
+    differ in the last bit whatever the release."""
+    before, now = ref.get("host") or {}, row.get("host") or {}
+    keys = ("cpu", "cpu_vector_flags")
+    if all(before.get(k) == now.get(k) for k in keys):
+        return ""
+    return (f"; recorded on another host ({before.get('cpu') or 'not recorded'} -> {now.get('cpu')}): "
+            "rerun the reference release here to compare releases")
 
 
 def differences(rows: list[dict], expected: list[dict]) -> list[str]:
@@ -62,7 +76,8 @@ def differences(rows: list[dict], expected: list[dict]) -> list[str]:
         elif (ref["obs_sha1"], ref["sum_reward"]) != (row["obs_sha1"], row["sum_reward"]):
             out.append(f"{row['env']}: sum_reward {ref['sum_reward']!r} -> {row['sum_reward']!r}, "
                        f"obs_sha1 {ref['obs_sha1'][:12]} -> {row['obs_sha1'][:12]} "
-                       f"(mujoco-mjx {ref['versions']['mujoco-mjx']} -> {row['versions']['mujoco-mjx']})")
+                       f"(mujoco-mjx {ref['versions']['mujoco-mjx']} -> {row['versions']['mujoco-mjx']})"
+                       + _host_change(ref, row))
     return out
 
 

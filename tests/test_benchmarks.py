@@ -324,6 +324,14 @@ def test_physics_digest_matches_a_plain_loop_and_flags_a_changed_rollout(tmp_pat
     assert physics_digest.main(["--envs", "point_goals", "--steps", "12", "--expect", str(moved)]) == 1
     assert "point_goals: sum_reward" in capsys.readouterr().err
     assert physics_digest.differences([row], [dict(row, steps=13)]) == ["point_goals: no expected row at 12 steps"]
+    # a reference from another CPU (or one that names none) is flagged as such, one from this host is not
+    from o2v_jax.provenance import host
+    assert row["host"] == host()
+    elsewhere = dict(row, obs_sha1="0" * 40, host=dict(row["host"], cpu="Some Other CPU"))
+    assert "another host (Some Other CPU ->" in physics_digest.differences([row], [elsewhere])[0]
+    unnamed = {k: v for k, v in dict(row, obs_sha1="0" * 40).items() if k != "host"}
+    assert "another host (not recorded ->" in physics_digest.differences([row], [unnamed])[0]
+    assert "another host" not in physics_digest.differences([row], [dict(row, obs_sha1="0" * 40)])[0]
 
 
 def test_physics_digest_rejects_bad_input_before_any_compile(capsys):
