@@ -59,8 +59,9 @@ def run_brax(args, seed: int) -> dict:
     return train_brax(args.env, brax_settings(args), seed)
 
 
-def train_brax(env: str, settings: dict, seed: int) -> dict:
-    """Brax's own PPO trainer on our registry's `env` with Brax keyword arguments `settings`."""
+def train_brax(env: str, settings: dict, seed: int, progress=None) -> dict:
+    """Brax's own PPO trainer on our registry's `env` with Brax keyword arguments `settings`;
+    `progress(point)` sees each eval point as it comes (a cut run still shows how far it got)."""
     from benchmarks import brax_compat
 
     brax_compat.install()
@@ -76,6 +77,8 @@ def train_brax(env: str, settings: dict, seed: int) -> dict:
                      "wall_s": round(time.perf_counter() - t0, 2)}
             train = brax_training_diagnostics(metrics, settings.get("entropy_cost", BRAX_ENTROPY_COST))
             curve.append(dict(point, train=train) if train else point)
+            if progress:
+                progress(point)
         if "training/sps" in metrics:
             sps.append(float(metrics["training/sps"]))
 
@@ -103,9 +106,10 @@ def run_ours(args, seed: int) -> dict:
     return train_ours(our_config(args, seed), args.eval_envs, seed)
 
 
-def train_ours(config, eval_envs: int, seed: int) -> dict:
+def train_ours(config, eval_envs: int, seed: int, progress=None) -> dict:
     """Our engine on `config` (one seed), a Brax-style eval (`eval_envs` stochastic episodes)
-    after every chunk: the eval curve, SPS per chunk, compile and wall time."""
+    after every chunk: the eval curve, SPS per chunk, compile and wall time; `progress(point)`
+    sees each eval point as it comes."""
     import jax
 
     from o2v_jax.engine import make_train
@@ -126,7 +130,10 @@ def train_ours(config, eval_envs: int, seed: int) -> dict:
 
     def evaluate(step):
         returns, _, _ = rollout(state.params, state.obs_stats, jax.random.fold_in(eval_key, step))
-        return {"step": step, "eval_return": float(np.mean(returns)), "wall_s": round(time.perf_counter() - t0, 2)}
+        point = {"step": step, "eval_return": float(np.mean(returns)), "wall_s": round(time.perf_counter() - t0, 2)}
+        if progress:
+            progress(point)
+        return point
 
     curve, sps = [evaluate(0)], []
     for c in range(config.num_chunks):

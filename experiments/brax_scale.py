@@ -10,15 +10,21 @@ Settings come from one place, `o2v_jax.presets`: our ppo is `--preset brax` (Bra
 its published per-task PPO settings), Brax's trainer gets the same settings translated by
 `benchmarks.brax_parity.brax_settings_for`, and o2v runs its GPU preset (same sizes, envs and
 hyperparameters, the option agent). Every run is one process-local training of one seed with a
-Brax-style evaluation (128 stochastic episodes) at 10 points; experiments/results/brax_scale.json
-is rewritten after every run, and runs already there with the same steps are skipped, so a call cut
-off by its time limit loses only the run it was in. The record is one device's (the first that runs
-into it); a call on another device is refused before it trains unless `--out` names another file.
+Brax-style evaluation (128 stochastic episodes) at 10 points after the first (halfcheetah: 4);
+experiments/results/brax_scale.json is rewritten after every run, and runs already there with the
+same steps are skipped, so a call cut off by its time limit loses only the run it was in. Each eval
+point is printed as it comes. `--budget-s S` starts no run that, at the longest wall time of a
+recorded run of its env, would end past S seconds from the start, so a 10-minute call does not
+spend its tail on a run it cannot finish. The record is one device's (the first that runs into it);
+a call on another device is refused before it trains unless `--out` names another file.
 
-Default budgets fit one run per 10-minute GPU call on an H100 (raw MJX stepping per batched
-step: ant 3.0 ms at 4096 envs, halfcheetah ~25 ms): ant 60M, humanoid 50M, halfcheetah 20M
-(Brax's halfcheetah setting is 50M: about 20 minutes of physics alone).
+Default budgets fit one run per 10-minute GPU call (raw MJX stepping per batched step on an H100:
+ant 3.0 ms at 4096 envs, halfcheetah ~25 ms): ant 60M, humanoid 50M, halfcheetah 20M (Brax's
+halfcheetah setting is 50M: about 20 minutes of physics alone). Halfcheetah's eval is 1,000
+sequential ~20 ms steps, so ten of them would cost ~200 s beside ~205 s of training physics at
+2,048 envs: session 56's o2v run at ten did not finish inside a 540 s call on an H200.
 """
+import time
 
 import argparse
 import json
@@ -33,7 +39,10 @@ RESULTS = HERE / "results" / "brax_scale.json"
 ENVS = ("ant", "halfcheetah", "humanoid")
 ALGOS = ("o2v", "ppo", "brax")
 DEFAULT_STEPS = {"ant": 60_000_000, "halfcheetah": 20_000_000, "humanoid": 50_000_000}
-EVALS, EVAL_ENVS = 10, 128
+EVAL_ENVS = 128
+# eval points after the first, per env: an eval episode is 1,000 sequential steps, the cost of ~6 training
+# iterations' physics on halfcheetah, so it gets fewer
+EVALS = {"ant": 10, "halfcheetah": 4, "humanoid": 10}
 
 
 def run_config(env: str, algo: str, steps: int, seed: int):
@@ -42,16 +51,28 @@ def run_config(env: str, algo: str, steps: int, seed: int):
 
     base = presets.preset(env, accelerator=True) if algo == "o2v" else presets.brax_ppo(env)
     config = replace(base, total_steps=steps, seed=seed)
-    return replace(config, iterations_per_chunk=max(1, config.num_iterations // EVALS))
+    return replace(config, iterations_per_chunk=max(1, config.num_iterations // EVALS[env]))
 
 
 def run_one(env: str, algo: str, steps: int, seed: int) -> dict:
     from benchmarks.brax_parity import brax_settings_for, train_brax, train_ours
 
     config = run_config(env, algo, steps, seed)
+
+    def progress(point):
+        print(f"  {env} {algo} seed {seed}: step {point['step']:,}, eval return {point['eval_return']:.1f}, "
+              f"{point['wall_s']:.0f}s", flush=True)
+
     if algo == "brax":
-        return train_brax(env, brax_settings_for(config, EVALS, EVAL_ENVS), seed)
-    return train_ours(config, EVAL_ENVS, seed)
+        return train_brax(env, brax_settings_for(config, EVALS[env], EVAL_ENVS), seed, progress)
+    return train_ours(config, EVAL_ENVS, seed, progress)
+
+
+def longest_run_s(record: dict, env: str) -> float | None:
+    """The longest wall time of any recorded run of `env` (None before the first): what the next one
+    is expected to take."""
+    walls = [r["wall_s"] for runs in record["results"].get(env, {}).values() for r in runs.values() if "wall_s" in r]
+    return max(walls) if walls else None
 
 
 def summarize(results: dict) -> dict:
@@ -182,8 +203,11 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--steps", nargs="*", default=[], metavar="ENV=STEPS")
     p.add_argument("--out", default=str(RESULTS))
+    p.add_argument("--budget-s", type=float, default=None, metavar="S",
+                   help="start no run expected (from its env's longest recorded run) to end past S seconds")
     p.add_argument("--report", action="store_true", help="only rebuild the README table from --out")
     args = p.parse_args(argv)
+    start = time.monotonic()
     out = Path(args.out)
     if args.report:
         report(json.loads(out.read_text()), HERE / "README.md", HERE / "results")
@@ -215,12 +239,18 @@ def main(argv=None) -> int:
     for seed in range(args.seeds):
         for env in args.envs:
             for algo in args.algos:
-                runs = record["results"].setdefault(env, {}).setdefault(algo, {})
-                if f"seed_{seed}" in runs:
+                if f"seed_{seed}" in record["results"].get(env, {}).get(algo, {}):
                     continue
+                expected, elapsed = longest_run_s(record, env), time.monotonic() - start
+                if args.budget_s is not None and expected is not None and elapsed + expected > args.budget_s:
+                    print(f"stopping before {env} {algo} seed {seed}: a run of {env} took up to {expected:.0f}s, "
+                          f"and {args.budget_s - elapsed:.0f}s of --budget-s are left", flush=True)
+                    save(record, out)
+                    print(json.dumps(record["summary"]))
+                    return 0
                 record["steps"][env] = steps[env]
                 r = run_one(env, algo, steps[env], seed)
-                runs[f"seed_{seed}"] = r
+                record["results"].setdefault(env, {}).setdefault(algo, {})[f"seed_{seed}"] = r
                 print(f"{env} {algo} seed {seed}: final eval return {r['curve'][-1]['eval_return']:.1f}, "
                       f"steady SPS {r['sps_steady']:,.0f}, wall {r['wall_s']:.0f}s", flush=True)
                 save(record, out)

@@ -19,7 +19,7 @@ fi
 echo "device: $DEV"
 STEP=${1:-auto}
 # auto names the next step for the card it got: issue 3's Brax seeds on an H100 (the parity record is an H100's),
-# else issue 6's Brax-scale halfcheetah (20M steps, ~25 ms per physics step at 4096 envs: ~120 s of physics per run)
+# else issue 6's Brax-scale halfcheetah (20M steps at 2,048 envs, ~20 ms per physics step: ~205 s of physics per run)
 if [ "$STEP" = auto ]; then
   case "$DEV" in *H100*) set -- pbrax ;; *) set -- bs halfcheetah ;; esac
   STEP=$1; echo "auto: $*"
@@ -46,11 +46,14 @@ case "$STEP:$DEV" in
   # issue 6's Brax-scale rows (ant: session 54, H200, 487 s for all three). A record is one device's,
   # so it is seeded from the committed one only where that ran on this GPU (its runs at the same steps are skipped);
   # otherwise $OUT's is a new device's record. Copy $OUT's file back. O2V and Brax's PPO first, so that a run cut
-  # by the time limit loses our ppo (which the parity benchmark measures against Brax's already), not the comparison
+  # by the time limit loses our ppo (which the parity benchmark measures against Brax's already), not the comparison.
+  # A halfcheetah run is ~400 s (session 56: o2v at ten evals did not finish in 540 s on an H200), one per call:
+  # --budget-s starts no run that its env's longest recorded one says would end past the time limit
   bs:*)
     R=experiments/results/brax_scale.json
     [ -f $R ] && python -c "import json,sys; sys.exit(json.load(open('$R')).get('device') != '$DEV')" && cp $R $OUT/
-    timeout ${T:-560} python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v brax ppo} --out $OUT/brax_scale.json ;;
+    timeout ${T:-560} python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v brax ppo} \
+      --budget-s $(( ${T:-560} - 20 )) --out $OUT/brax_scale.json ;;
   # `python -m experiments.transfer --todo --device gpu` lists the rows left (all six pairs x o2v ppo dac since the
   # stagger but fish o2v and dac, session 55, 379 s for both; session 51's cheetah and fish ppo rows are
   # unstaggered); 2M-step pairs took 90-270 s (cheetah o2v 264 s, cheetah's three 582 s in one call, DAC cut at 1M),

@@ -143,6 +143,34 @@ def test_brax_scale_steps_and_configs():
     assert (o2v.num_envs, o2v.unroll_length, o2v.hparams) == (ppo.num_envs, ppo.unroll_length, ppo.hparams)
     # 50M / (2048 envs x 160 steps) -> 153 iterations, 15 per chunk -> 11 chunks (eval points)
     assert (ppo.num_iterations, ppo.chunk_iterations, ppo.num_chunks) == (153, 15, 11)
+    # halfcheetah's 1,000-step evals cost as much as ~6 iterations of its physics: 4 after the first, not 10
+    # (20M / 327,680 -> 62 iterations, 15 per chunk -> 5 chunks, the last of two iterations)
+    hc = brax_scale.run_config("halfcheetah", "o2v", 20_000_000, 0)
+    assert (hc.num_iterations, hc.chunk_iterations, hc.num_chunks) == (62, 15, 5)
+
+
+def test_brax_scale_starts_no_run_that_would_end_past_its_budget(tmp_path, monkeypatch, capsys):
+    from experiments import brax_scale
+
+    clock = [0.0]
+    monkeypatch.setattr(brax_scale.time, "monotonic", lambda: clock[0])
+
+    def fake_run(env, algo, steps, seed):  # each run takes 300 s of the fake clock
+        clock[0] += 300.0
+        return dict(_run(100.0, 5.0), wall_s=300.0)
+
+    monkeypatch.setattr(brax_scale, "run_one", fake_run)
+    out = tmp_path / "scale.json"
+    argv = ["--envs", "ant", "--algos", "o2v", "brax", "ppo", "--out", str(out)]
+    # the first run has no estimate and starts; at 300 s, another 300 s run would end past 500
+    assert brax_scale.main(argv + ["--budget-s", "500"]) == 0
+    assert list(json.loads(out.read_text())["results"]["ant"]) == ["o2v"]
+    assert "stopping before ant brax seed 0: a run of ant took up to 300s, and 200s of --budget-s are left" in \
+        capsys.readouterr().out
+    # the next call continues the record; with room for two runs it does both
+    clock[0] = 0.0
+    assert brax_scale.main(argv + ["--budget-s", "650"]) == 0
+    assert list(json.loads(out.read_text())["results"]["ant"]) == ["o2v", "brax", "ppo"]
 
 
 def test_brax_scale_report_table(tmp_path):
@@ -1178,6 +1206,8 @@ def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
     h200, _, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "auto")
     assert h200.returncode == 0, h200.stderr
     assert "experiments.brax_scale --envs halfcheetah --algos o2v brax ppo" in h200.stdout
+    # a halfcheetah run is ~400 s: no second one starts inside the call's default 560 s limit (session 56)
+    assert "--budget-s 540" in h200.stdout
     assert "brax_parity" not in h200.stdout
 
 
