@@ -55,9 +55,9 @@ case "$STEP:$DEV" in
     timeout ${T:-560} python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v brax ppo} \
       --budget-s $(( ${T:-560} - 20 )) --out $OUT/brax_scale.json ;;
   # `python -m experiments.transfer --todo --device gpu` lists the rows left (all six pairs x o2v ppo dac since the
-  # stagger but fish o2v and dac, session 55, 379 s for both; session 51's cheetah and fish ppo rows are
-  # unstaggered); 2M-step pairs took 90-270 s (cheetah o2v 264 s, cheetah's three 582 s in one call, DAC cut at 1M),
-  # so two fit a call:
+  # stagger but fish o2v and dac, session 55, 379 s for both, and cartpole's three, session 56, 279 s for o2v and
+  # ppo, 144 s for dac; session 51's cheetah and fish ppo rows are unstaggered); 2M-step pairs took 80-270 s
+  # (cheetah o2v 264 s, cheetah's three 582 s in one call, DAC cut at 1M), so two fit a call:
   # on the still-warm machine `ALGOS=dac bash experiments/gpu_steps.sh tr PAIR` resumes a cut pair from /tmp/truns
   # (reacher dac, session 25: $OUT starts empty, so name only the cut agent); ALGOS picks the agents
   tr:*) timeout ${T:-540} python -m experiments.transfer --pairs ${2:-cheetah} --algos ${ALGOS:-o2v dac} --seeds 10 --out $OUT/t.json --runs-dir /tmp/truns
