@@ -24,11 +24,11 @@ halfcheetah setting is 50M: about 20 minutes of physics alone). Halfcheetah's ev
 sequential ~20 ms steps, so ten of them would cost ~200 s beside ~205 s of training physics at
 2,048 envs: session 56's o2v run at ten did not finish inside a 540 s call on an H200.
 """
-import time
 
 import argparse
 import json
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
