@@ -236,24 +236,21 @@ def main(argv=None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     record["versions"], record["host"] = versions(), host()
-    for seed in range(args.seeds):
-        for env in args.envs:
-            for algo in args.algos:
-                if f"seed_{seed}" in record["results"].get(env, {}).get(algo, {}):
-                    continue
-                expected, elapsed = longest_run_s(record, env), time.monotonic() - start
-                if args.budget_s is not None and expected is not None and elapsed + expected > args.budget_s:
-                    print(f"stopping before {env} {algo} seed {seed}: a run of {env} took up to {expected:.0f}s, "
-                          f"and {args.budget_s - elapsed:.0f}s of --budget-s are left", flush=True)
-                    save(record, out)
-                    print(json.dumps(record["summary"]))
-                    return 0
-                record["steps"][env] = steps[env]
-                r = run_one(env, algo, steps[env], seed)
-                record["results"].setdefault(env, {}).setdefault(algo, {})[f"seed_{seed}"] = r
-                print(f"{env} {algo} seed {seed}: final eval return {r['curve'][-1]['eval_return']:.1f}, "
-                      f"steady SPS {r['sps_steady']:,.0f}, wall {r['wall_s']:.0f}s", flush=True)
-                save(record, out)
+    # one flat queue of the runs the record lacks, so that the budget's stop and the end share one exit
+    todo = [(seed, env, algo) for seed in range(args.seeds) for env in args.envs for algo in args.algos
+            if f"seed_{seed}" not in record["results"].get(env, {}).get(algo, {})]
+    for seed, env, algo in todo:
+        expected, elapsed = longest_run_s(record, env), time.monotonic() - start
+        if args.budget_s is not None and expected is not None and elapsed + expected > args.budget_s:
+            print(f"stopping before {env} {algo} seed {seed}: a run of {env} took up to {expected:.0f}s, "
+                  f"and {args.budget_s - elapsed:.0f}s of --budget-s are left", flush=True)
+            break
+        record["steps"][env] = steps[env]
+        r = run_one(env, algo, steps[env], seed)
+        record["results"].setdefault(env, {}).setdefault(algo, {})[f"seed_{seed}"] = r
+        print(f"{env} {algo} seed {seed}: final eval return {r['curve'][-1]['eval_return']:.1f}, "
+              f"steady SPS {r['sps_steady']:,.0f}, wall {r['wall_s']:.0f}s", flush=True)
+        save(record, out)
     save(record, out)
     print(json.dumps(record["summary"]))
     return 0
