@@ -71,7 +71,7 @@ def train_brax(env: str, settings: dict, seed: int, progress=None) -> dict:
 
     curve, sps, t0 = [], [], time.perf_counter()
 
-    def progress(step, metrics):
+    def on_metrics(step, metrics):
         if "eval/episode_reward" in metrics:
             point = {"step": int(step), "eval_return": float(metrics["eval/episode_reward"]),
                      "wall_s": round(time.perf_counter() - t0, 2)}
@@ -82,7 +82,7 @@ def train_brax(env: str, settings: dict, seed: int, progress=None) -> dict:
         if "training/sps" in metrics:
             sps.append(float(metrics["training/sps"]))
 
-    brax_ppo.train(environment=make_env(env), seed=seed, progress_fn=progress, **settings)
+    brax_ppo.train(environment=make_env(env), seed=seed, progress_fn=on_metrics, **settings)
     # Brax's first two epochs include its (double) compile: steady SPS is from the third on.
     steady = sps[2:] or sps[-1:]
     return {"curve": curve, "sps_per_epoch": sps, "sps_steady": float(np.median(steady)),

@@ -284,6 +284,32 @@ def test_brax_training_losses_map_to_our_diagnostics_by_hand():
     assert brax_training_diagnostics({"training/v_loss": float("nan")}, 1e-2) == {"action_value_loss": None}
 
 
+def test_train_brax_records_each_eval_point_and_passes_it_to_progress(monkeypatch):
+    """Brax's trainer, faked: train_brax must turn its progress_fn calls into the curve, the
+    per-epoch SPS and one `progress(point)` call per eval point. Session 57's first GPU call
+    died here on a name clash (the inner callback shadowed the `progress` argument)."""
+    from brax.training.agents.ppo import train as brax_ppo
+
+    from benchmarks.brax_parity import train_brax
+
+    def fake_train(environment, seed, progress_fn, **settings):
+        assert settings == {"entropy_cost": 1e-2, "num_timesteps": 20}
+        progress_fn(0, {"eval/episode_reward": -1.0})  # Brax evaluates before any training
+        for epoch in (1, 2, 3):
+            progress_fn(10 * epoch, {"training/sps": 100.0 * epoch})
+            progress_fn(10 * epoch, {"eval/episode_reward": 5.0 * epoch, "training/v_loss": 2.0})
+
+    monkeypatch.setattr(brax_ppo, "train", fake_train)
+    seen = []
+    out = train_brax("point_goals", {"entropy_cost": 1e-2, "num_timesteps": 20}, 0, seen.append)
+    assert [p["step"] for p in out["curve"]] == [0, 10, 20, 30]
+    assert [p["eval_return"] for p in out["curve"]] == [-1.0, 5.0, 10.0, 15.0]
+    assert "train" not in out["curve"][0] and out["curve"][1]["train"] == {"action_value_loss": 4.0}
+    assert seen == [{k: p[k] for k in ("step", "eval_return", "wall_s")} for p in out["curve"]]
+    assert out["sps_per_epoch"] == [100.0, 200.0, 300.0] and out["sps_steady"] == 300.0  # from the third epoch
+    assert train_brax("point_goals", {"entropy_cost": 1e-2, "num_timesteps": 20}, 0)["curve"][-1]["step"] == 30
+
+
 def test_recompute_cost_compares_both_bootstrap_paths_and_restores_the_shortcut(capsys):
     """The benchmark's next-value program must do less work than the general one (fewer FLOPs by
     XLA's count), both must time, and the engine's switch must be back afterwards; bad sizes and
