@@ -1,5 +1,5 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: pbrax (issue 3) on an H100, else bs halfcheetah.
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: parity (issue 3) on an H100, else bs halfcheetah.
 # Since session 51 the GPU protocol staggers episode starts (presets.paper), so that a GPU row's final return
 # comes from its last 10% as a CPU row's does; every GPU row before it is stale (`--todo` lists them).
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
@@ -18,10 +18,12 @@ else
 fi
 echo "device: $DEV"
 STEP=${1:-auto}
-# auto names the next step for the card it got: issue 3's Brax seeds on an H100 (the parity record is an H100's),
+# auto names the next step for the card it got: issue 3's seeds of ours on an H100 (the parity record is an H100's;
+# Brax's three seeds have their diagnostics since session 57, and ours' session-15 runs are superseded by the preset's
+# data-path switches, so the record has no run of ours),
 # else issue 6's Brax-scale halfcheetah (20M steps at 2,048 envs, ~20 ms per physics step: ~205 s of physics per run)
 if [ "$STEP" = auto ]; then
-  case "$DEV" in *H100*) set -- pbrax ;; *) set -- bs halfcheetah ;; esac
+  case "$DEV" in *H100*) set -- parity ;; *) set -- bs halfcheetah ;; esac
   STEP=$1; echo "auto: $*"
 fi
 # each run's metrics.jsonl (losses, entropies, option usage per log point) comes back beside the side file
@@ -29,11 +31,13 @@ keep_metrics() { for d in $1/*/; do n=$(basename "$d"); [ -f "$d/metrics.jsonl" 
 m1m() { timeout ${T:-540} python -m experiments.mujoco_1m --seeds 10 --out $OUT/$1.json --runs-dir /tmp/runs "${@:2}"; r=$?
         keep_metrics /tmp/runs; return $r; }
 case "$STEP:$DEV" in
-  # our three parity seeds are in the record, so `parity` only runs seeds past them (SEEDS=4 for a fourth)
+  # our seeds of the current --preset brax (~150 s each on an H100); seeds already in the record are skipped, so
+  # SEEDS=4 runs a fourth once the three are there
   parity:*)
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds ${SEEDS:-3} --only ours --out $OUT/brax_parity.json ;;
-  # issue 3: Brax's three seeds again, now with their training diagnostics beside ours' (~560 s; the record is an H100's)
+  # issue 3: Brax's seeds that lack training diagnostics, again (session 57 reran all three, 208-230 s each; the record
+  # is an H100's)
   pbrax:*H100*)
     [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds 3 --only brax --rerun-undiagnosed --out $OUT/brax_parity.json ;;

@@ -1195,13 +1195,14 @@ def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
 
     h100, _, repo = run_gpu_steps(tmp_path, "NVIDIA H100 80GB HBM3", "auto")
     assert h100.returncode == 0, h100.stderr
-    assert "benchmarks.brax_parity --seeds 3 --only brax --rerun-undiagnosed" in h100.stdout
-    # the step is only worth a call while the H100 record has Brax seeds without diagnostics: once they are
-    # rerun, `auto` there must point at the next H100 step (session 55 found it running seeds all skipped)
+    assert "benchmarks.brax_parity --seeds 3 --only ours" in h100.stdout
+    # the step is only worth a call while the H100 record lacks seeds of ours: once they are there, `auto`
+    # must point at the next H100 step (session 55 found it running seeds all skipped)
     parity = json.loads((repo / "benchmarks/results/brax_parity.json").read_text())
     assert parity["device"].startswith("NVIDIA H100")
-    assert any(not has_diagnostics(run) for run in parity["results"]["brax"].values()), \
-        "every Brax parity seed has diagnostics: auto on an H100 would do nothing"
+    assert len(parity["results"]["ours"]) < 3, "the record has three seeds of ours: auto on an H100 would do nothing"
+    # and Brax's side is done: its seeds all carry the diagnostics that the comparison reads (session 57)
+    assert len(parity["results"]["brax"]) == 3 and all(map(has_diagnostics, parity["results"]["brax"].values()))
 
     h200, _, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "auto")
     assert h200.returncode == 0, h200.stderr
