@@ -1,5 +1,5 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: parity (issue 3) on an H100, else bs halfcheetah.
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: tr walker1 (issue 7) on an H100, else bs halfcheetah.
 # Since session 51 the GPU protocol staggers episode starts (presets.paper), so that a GPU row's final return
 # comes from its last 10% as a CPU row's does; every GPU row before it is stale (`--todo` lists them).
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
@@ -18,16 +18,17 @@ else
 fi
 echo "device: $DEV"
 STEP=${1:-auto}
-# auto names the next step for the card it got: issue 3's seeds of ours on an H100 (the parity record is an H100's;
-# Brax's three seeds have their diagnostics since session 57, and ours' session-15 runs are superseded by the preset's
-# data-path switches, so the record has no run of ours),
-# else issue 6's Brax-scale halfcheetah (20M steps at 2,048 envs, ~20 ms per physics step: ~205 s of physics per run)
+# auto names the next step for the card it got: issue 7's walker pairs on an H100 (issue 3's parity record is
+# complete since session 58; transfer rows may come from either card), else issue 6's Brax-scale halfcheetah
+# (20M steps at 2,048 envs, ~20 ms per physics step: ~205 s of physics per run; its record is an H200's)
 if [ "$STEP" = auto ]; then
-  case "$DEV" in *H100*) set -- parity ;; *) set -- bs halfcheetah ;; esac
-  STEP=$1; echo "auto: $*"
+  case "$DEV" in *H100*) set -- tr walker1; ALGOS=${ALGOS:-o2v ppo} ;; *) set -- bs halfcheetah ;; esac
+  STEP=$1; echo "auto: $* ${ALGOS:-}"
 fi
-# each run's metrics.jsonl (losses, entropies, option usage per log point) comes back beside the side file
-keep_metrics() { for d in $1/*/; do n=$(basename "$d"); [ -f "$d/metrics.jsonl" ] && cp "$d/metrics.jsonl" "$OUT/$n.metrics.jsonl"; done; return 0; }
+# each run's metrics.jsonl (losses, entropies, option usage per log point) comes back beside the side file; only
+# runs whose name starts with $2, since a warm machine's runs dir still holds earlier calls' and a call brings back
+# at most 8 files (session 58 lost a side file to that limit)
+keep_metrics() { for d in $1/${2:-}*/; do n=$(basename "$d"); [ -f "$d/metrics.jsonl" ] && cp "$d/metrics.jsonl" "$OUT/$n.metrics.jsonl"; done; return 0; }
 m1m() { timeout ${T:-540} python -m experiments.mujoco_1m --seeds 10 --out $OUT/$1.json --runs-dir /tmp/runs "${@:2}"; r=$?
         keep_metrics /tmp/runs; return $r; }
 case "$STEP:$DEV" in
@@ -64,8 +65,8 @@ case "$STEP:$DEV" in
   # (cheetah o2v 264 s, cheetah's three 582 s in one call, DAC cut at 1M), so two fit a call:
   # on the still-warm machine `ALGOS=dac bash experiments/gpu_steps.sh tr PAIR` resumes a cut pair from /tmp/truns
   # (reacher dac, session 25: $OUT starts empty, so name only the cut agent); ALGOS picks the agents
-  tr:*) timeout ${T:-540} python -m experiments.transfer --pairs ${2:-cheetah} --algos ${ALGOS:-o2v dac} --seeds 10 --out $OUT/t.json --runs-dir /tmp/truns
-        keep_metrics /tmp/truns ;;
+  tr:*) timeout ${T:-540} python -m experiments.transfer --pairs ${2:-cheetah} --algos ${ALGOS:-o2v dac} --seeds 10 --out $OUT/t.json --runs-dir ${TRUNS:-/tmp/truns}
+        keep_metrics ${TRUNS:-/tmp/truns} ${2:-cheetah}- ;;
   flags:*)
     SP=$(python -c "import jaxlib,os;print(os.path.dirname(os.path.dirname(jaxlib.__file__)))")
     for f in $(find $SP/jaxlib $SP/jax_plugins $SP/jax_cuda* -name '*.so*' 2>/dev/null); do strings $f | grep -oE 'xla_gpu_[a-z0-9_]*(split|gemm|autotun|command_buffer)[a-z0-9_]*'; done | sort -u > $OUT/xla_flags.txt; wc -l $OUT/xla_flags.txt

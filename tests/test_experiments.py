@@ -1195,14 +1195,16 @@ def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
 
     h100, _, repo = run_gpu_steps(tmp_path, "NVIDIA H100 80GB HBM3", "auto")
     assert h100.returncode == 0, h100.stderr
-    assert "benchmarks.brax_parity --seeds 3 --only ours" in h100.stdout
-    # the step is only worth a call while the H100 record lacks seeds of ours: once they are there, `auto`
-    # must point at the next H100 step (session 55 found it running seeds all skipped)
+    assert "experiments.transfer --pairs walker1 --algos o2v ppo --seeds 10" in h100.stdout
+    # the parity step is done: the H100 record has three seeds a side, Brax's with diagnostics, and a summary
+    # (session 58); while it lacked ours, auto on an H100 ran them (session 55 found it running seeds all skipped)
     parity = json.loads((repo / "benchmarks/results/brax_parity.json").read_text())
-    assert parity["device"].startswith("NVIDIA H100")
-    assert len(parity["results"]["ours"]) < 3, "the record has three seeds of ours: auto on an H100 would do nothing"
-    # and Brax's side is done: its seeds all carry the diagnostics that the comparison reads (session 57)
+    assert parity["device"].startswith("NVIDIA H100") and parity["summary"]["device"] == parity["device"]
+    assert len(parity["results"]["ours"]) == 3
     assert len(parity["results"]["brax"]) == 3 and all(map(has_diagnostics, parity["results"]["brax"].values()))
+    # and the walker pair is still to do on a GPU: once its rows are there, auto must point at the next step
+    transfer = json.loads((repo / "experiments/results/transfer.json").read_text())
+    assert not {"o2v@gpu", "ppo@gpu"} & set(transfer["pairs"].get("walker1", {})), "walker1 is done: move auto on"
 
     h200, _, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "auto")
     assert h200.returncode == 0, h200.stderr
@@ -1210,6 +1212,26 @@ def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
     # a halfcheetah run is ~400 s: no second one starts inside the call's default 560 s limit (session 56)
     assert "--budget-s 540" in h200.stdout
     assert "brax_parity" not in h200.stdout
+
+
+def test_gpu_steps_transfer_brings_back_only_its_own_pair_metrics(tmp_path):
+    # a warm machine's runs dir still holds earlier calls' runs, and a call brings back at most 8 files: session 58
+    # lost a side file (t.json) when the metrics of an earlier pair's runs filled the slots
+    import os
+
+    runs = tmp_path / "truns"
+    for name in ("reacher-o2v", "reacher-ppo", "cheetah-o2v", "fish-ppo"):
+        (runs / name).mkdir(parents=True)
+        (runs / name / "metrics.jsonl").write_text(name)
+    os.environ["TRUNS"] = str(runs)
+    try:
+        done, out, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "tr", "reacher")
+    finally:
+        del os.environ["TRUNS"]
+    assert done.returncode == 0, done.stderr
+    assert f"--pairs reacher --algos o2v dac --seeds 10 --out {out}/t.json --runs-dir {runs}" in done.stdout
+    assert sorted(p.name for p in out.iterdir()) == ["reacher-o2v.metrics.jsonl", "reacher-ppo.metrics.jsonl"]
+    assert (out / "reacher-o2v.metrics.jsonl").read_text() == "reacher-o2v"
 
 
 def test_gpu_steps_seed_a_record_only_from_one_of_the_same_card(tmp_path):
