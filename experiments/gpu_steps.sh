@@ -29,8 +29,9 @@ fi
 # runs whose name starts with $2, since a warm machine's runs dir still holds earlier calls' and a call brings back
 # at most 8 files (session 58 lost a side file to that limit)
 keep_metrics() { for d in $1/${2:-}*/; do n=$(basename "$d"); [ -f "$d/metrics.jsonl" ] && cp "$d/metrics.jsonl" "$OUT/$n.metrics.jsonl"; done; return 0; }
-m1m() { timeout ${T:-540} python -m experiments.mujoco_1m --seeds 10 --out $OUT/$1.json --runs-dir /tmp/runs "${@:2}"; r=$?
-        keep_metrics /tmp/runs; return $r; }
+# m1m NAME --tasks TASK ...: the runs of TASK alone come back
+m1m() { timeout ${T:-540} python -m experiments.mujoco_1m --seeds 10 --out $OUT/$1.json --runs-dir ${RUNS:-/tmp/runs} "${@:2}"; r=$?
+        keep_metrics ${RUNS:-/tmp/runs} $3-; return $r; }
 case "$STEP:$DEV" in
   # our seeds of the current --preset brax (~150 s each on an H100); seeds already in the record are skipped, so
   # SEEDS=4 runs a fourth once the three are there

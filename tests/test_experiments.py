@@ -1214,24 +1214,28 @@ def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
     assert "brax_parity" not in h200.stdout
 
 
-def test_gpu_steps_transfer_brings_back_only_its_own_pair_metrics(tmp_path):
-    # a warm machine's runs dir still holds earlier calls' runs, and a call brings back at most 8 files: session 58
+def test_gpu_steps_bring_back_only_their_own_runs_metrics(tmp_path, monkeypatch):
+    # a warm machine's runs dirs still hold earlier calls' runs, and a call brings back at most 8 files: session 58
     # lost a side file (t.json) when the metrics of an earlier pair's runs filled the slots
-    import os
-
-    runs = tmp_path / "truns"
-    for name in ("reacher-o2v", "reacher-ppo", "cheetah-o2v", "fish-ppo"):
+    runs = tmp_path / "runs"
+    for name in ("reacher-o2v", "reacher-ppo", "cheetah-o2v", "fish-ppo", "halfcheetah-ppo", "humanoidstandup-ppoc"):
         (runs / name).mkdir(parents=True)
         (runs / name / "metrics.jsonl").write_text(name)
-    os.environ["TRUNS"] = str(runs)
-    try:
-        done, out, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "tr", "reacher")
-    finally:
-        del os.environ["TRUNS"]
-    assert done.returncode == 0, done.stderr
-    assert f"--pairs reacher --algos o2v dac --seeds 10 --out {out}/t.json --runs-dir {runs}" in done.stdout
+    monkeypatch.setenv("TRUNS", str(runs))
+    monkeypatch.setenv("RUNS", str(runs))
+
+    transfer, out, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "tr", "reacher")
+    assert transfer.returncode == 0, transfer.stderr
+    assert f"--pairs reacher --algos o2v dac --seeds 10 --out {out}/t.json --runs-dir {runs}" in transfer.stdout
     assert sorted(p.name for p in out.iterdir()) == ["reacher-o2v.metrics.jsonl", "reacher-ppo.metrics.jsonl"]
     assert (out / "reacher-o2v.metrics.jsonl").read_text() == "reacher-o2v"
+
+    # the same for a paper-protocol step: its task's runs alone
+    (tmp_path / "m1m").mkdir()
+    protocol, out, _ = run_gpu_steps(tmp_path / "m1m", "NVIDIA H200", "hc", "ppo")
+    assert protocol.returncode == 0, protocol.stderr
+    assert f"--runs-dir {runs} --tasks halfcheetah --algos ppo" in protocol.stdout
+    assert sorted(p.name for p in out.iterdir()) == ["halfcheetah-ppo.metrics.jsonl"]
 
 
 def test_gpu_steps_seed_a_record_only_from_one_of_the_same_card(tmp_path):
