@@ -29,9 +29,10 @@ fi
 # runs whose name starts with $2, since a warm machine's runs dir still holds earlier calls' and a call brings back
 # at most 8 files (session 58 lost a side file to that limit)
 keep_metrics() { for d in $1/${2:-}*/; do n=$(basename "$d"); [ -f "$d/metrics.jsonl" ] && cp "$d/metrics.jsonl" "$OUT/$n.metrics.jsonl"; done; return 0; }
-# m1m NAME --tasks TASK ...: the runs of TASK alone come back
-m1m() { timeout ${T:-540} python -m experiments.mujoco_1m --seeds 10 --out $OUT/$1.json --runs-dir ${RUNS:-/tmp/runs} "${@:2}"; r=$?
-        keep_metrics ${RUNS:-/tmp/runs} $3-; return $r; }
+# m1m NAME TASK ALGO...: paper-protocol pairs into $OUT/NAME.json; the runs of TASK alone come back
+m1m() { timeout ${T:-540} python -m experiments.mujoco_1m --seeds 10 --out $OUT/$1.json --runs-dir ${RUNS:-/tmp/runs} \
+          --tasks $2 --algos "${@:3}"; r=$?
+        keep_metrics ${RUNS:-/tmp/runs} $2-; return $r; }
 case "$STEP:$DEV" in
   # our seeds of the current --preset brax (~150 s each on an H100); seeds already in the record are skipped, so
   # SEEDS=4 runs a fourth once the three are there
@@ -47,8 +48,8 @@ case "$STEP:$DEV" in
   # one (task, agent) of issue 6 per call, staggered. Sessions 52, 54 and 55 (H200) ran humanoidstandup's five
   # (324-370 s) and halfcheetah's five (176-215 s each; PPOC and AHP in one call, 395 s); --merge moved each CPU
   # row it replaced to `halfcheetah/ALGO device=cpu`. $OUT starts empty, so a step reruns its rows from scratch
-  hc:*) m1m hc --tasks halfcheetah --algos ${2:-ppo} ;;
-  hsu:*) m1m hsu --tasks humanoidstandup --algos ${2:-ppoc} ;;
+  hc:*) m1m hc halfcheetah ${2:-ppo} ;;
+  hsu:*) m1m hsu humanoidstandup ${2:-ppoc} ;;
   # issue 6's Brax-scale rows (ant: session 54, H200, 487 s for all three). A record is one device's,
   # so it is seeded from the committed one only where that ran on this GPU (its runs at the same steps are skipped);
   # otherwise $OUT's is a new device's record. Copy $OUT's file back. O2V and Brax's PPO first, so that a run cut

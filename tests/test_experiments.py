@@ -1204,7 +1204,8 @@ def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
     assert len(parity["results"]["brax"]) == 3 and all(map(has_diagnostics, parity["results"]["brax"].values()))
     # and the walker pair is still to do on a GPU: once its rows are there, auto must point at the next step
     transfer = json.loads((repo / "experiments/results/transfer.json").read_text())
-    assert not {"o2v@gpu", "ppo@gpu"} & set(transfer["pairs"].get("walker1", {})), "walker1 is done: move auto on"
+    assert not {"walker1/o2v@gpu", "walker1/ppo@gpu"} & set(transfer["pairs"]), "walker1 is done: move auto on"
+    assert "fish/o2v@gpu" in transfer["pairs"]  # the keys are PAIR/ALGO@gpu, so the check above can fail
 
     h200, _, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "auto")
     assert h200.returncode == 0, h200.stderr
