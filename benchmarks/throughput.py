@@ -199,6 +199,8 @@ def run_sweeps(args, sizes, out_dir: Path) -> list[dict]:
     rows = []
 
     def add(r):
+        # rows from earlier runs stay in the file beside this run's: the date says which ran together
+        r.setdefault("date", time.strftime("%Y-%m-%d", time.gmtime()))
         print(json.dumps({k: r.get(k) for k in ("name", "num_envs", "num_options", "num_seeds", "compile_s",
                                                  "sps_steady", "sps_overall", "peak_mem_bytes", "iteration_ms",
                                                  "rollout_ms")}), flush=True)

@@ -1,5 +1,5 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: tr walker1 (issue 7) on an H100, else bs halfcheetah.
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: tp base (issue 4) on an H100, else bs halfcheetah.
 # Since session 51 the GPU protocol staggers episode starts (presets.paper), so that a GPU row's final return
 # comes from its last 10% as a CPU row's does; every GPU row before it is stale (`--todo` lists them).
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
@@ -18,21 +18,25 @@ else
 fi
 echo "device: $DEV"
 STEP=${1:-auto}
-# auto names the next step for the card it got: issue 7's walker pairs on an H100 (issue 3's parity record is
-# complete since session 58; transfer rows may come from either card), else issue 6's Brax-scale halfcheetah
-# (20M steps at 2,048 envs, ~20 ms per physics step: ~205 s of physics per run; its record is an H200's)
+# auto names the next step for the card it got: on an H100 issue 4's base sweep in one process (that record's
+# O2V and Brax rows came from different sessions' processes; issue 3's parity record is complete since session 58,
+# issue 7's transfer rows since session 59), else issue 6's Brax-scale halfcheetah (20M steps at 2,048 envs,
+# ~20 ms per physics step: ~205 s of physics per run; its record is an H200's)
 if [ "$STEP" = auto ]; then
-  case "$DEV" in *H100*) set -- tr walker1; ALGOS=${ALGOS:-o2v ppo} ;; *) set -- bs halfcheetah ;; esac
+  case "$DEV" in *H100*) set -- tp base ;; *) set -- bs halfcheetah ;; esac
   STEP=$1; echo "auto: $* ${ALGOS:-}"
 fi
-# each run's metrics.jsonl (losses, entropies, option usage per log point) comes back beside the side file; only
-# runs whose name starts with $2, since a warm machine's runs dir still holds earlier calls' and a call brings back
-# at most 8 files (session 58 lost a side file to that limit)
-keep_metrics() { for d in $1/${2:-}*/; do n=$(basename "$d"); [ -f "$d/metrics.jsonl" ] && cp "$d/metrics.jsonl" "$OUT/$n.metrics.jsonl"; done; return 0; }
+# keep_metrics DIR PREFIX ALGO...: each run's metrics.jsonl (losses, entropies, option usage per log point) comes
+# back beside the side file; only the runs of this step (PREFIX then one of its agents, and that run's variants),
+# since a warm machine's runs dir still holds earlier calls' and a call brings back at most 8 files (session 58 lost
+# a side file to that limit; session 59's second step of a call brought back its pair's earlier agents)
+keep_metrics() { local dir=$1 prefix=$2 a d; shift 2
+  for a in "$@"; do for d in "$dir/$prefix$a/" "$dir/$prefix$a"-*/; do
+    [ -f "$d/metrics.jsonl" ] && cp "$d/metrics.jsonl" "$OUT/$(basename "$d").metrics.jsonl"; done; done; return 0; }
 # m1m NAME TASK ALGO...: paper-protocol pairs into $OUT/NAME.json; the runs of TASK alone come back
 m1m() { timeout ${T:-540} python -m experiments.mujoco_1m --seeds 10 --out $OUT/$1.json --runs-dir ${RUNS:-/tmp/runs} \
           --tasks $2 --algos "${@:3}"; r=$?
-        keep_metrics ${RUNS:-/tmp/runs} $2-; return $r; }
+        keep_metrics ${RUNS:-/tmp/runs} $2- "${@:3}"; return $r; }
 case "$STEP:$DEV" in
   # our seeds of the current --preset brax (~150 s each on an H100); seeds already in the record are skipped, so
   # SEEDS=4 runs a fourth once the three are there
@@ -61,14 +65,20 @@ case "$STEP:$DEV" in
     [ -f $R ] && python -c "import json,sys; sys.exit(json.load(open('$R')).get('device') != '$DEV')" && cp $R $OUT/
     timeout ${T:-560} python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v brax ppo} \
       --budget-s $(( ${T:-560} - 20 )) --out $OUT/brax_scale.json ;;
-  # `python -m experiments.transfer --todo --device gpu` lists the rows left (all six pairs x o2v ppo dac since the
-  # stagger but fish o2v and dac, session 55, 379 s for both, and cartpole's three, session 56, 279 s for o2v and
-  # ppo, 144 s for dac; session 51's cheetah and fish ppo rows are unstaggered); 2M-step pairs took 80-270 s
-  # (cheetah o2v 264 s, cheetah's three 582 s in one call, DAC cut at 1M), so two fit a call:
+  # `python -m experiments.transfer --todo --device gpu` lists the rows left (none since session 59: all six pairs x
+  # o2v ppo dac ran staggered in sessions 55-59); 2M-step pairs took 80-280 s (walker o2v 265-272 s, dac 223-226 s,
+  # ppo 150-180 s on an H100; cheetah's three 582 s in one call, DAC cut at 1M), so two fit a call:
   # on the still-warm machine `ALGOS=dac bash experiments/gpu_steps.sh tr PAIR` resumes a cut pair from /tmp/truns
   # (reacher dac, session 25: $OUT starts empty, so name only the cut agent); ALGOS picks the agents
   tr:*) timeout ${T:-540} python -m experiments.transfer --pairs ${2:-cheetah} --algos ${ALGOS:-o2v dac} --seeds 10 --out $OUT/t.json --runs-dir ${TRUNS:-/tmp/truns}
-        keep_metrics ${TRUNS:-/tmp/truns} ${2:-cheetah}- ;;
+        keep_metrics ${TRUNS:-/tmp/truns} ${2:-cheetah}- ${ALGOS:-o2v dac} ;;
+  # issue 4: raw MJX, Brax's PPO and our ppo / o2v / dac at ant's 4,096 envs in one process, so that every ratio
+  # is of one run (session 12's H200 base sweep took two calls with the seeds and options sweeps); seeded from this
+  # card's committed record, whose other rows it keeps, and written row by row, so a cut call keeps what it measured
+  tp:*)
+    F=$(python -c "from benchmarks.results_file import device_path; print(device_path('benchmarks/results', 'throughput', '$DEV'))")
+    [ -f "$F" ] && cp "$F" $OUT/
+    timeout ${T:-560} python -m benchmarks.throughput --sweep ${2:-base} --algos ${ALGOS:-ppo o2v dac} --out-dir $OUT ;;
   flags:*)
     SP=$(python -c "import jaxlib,os;print(os.path.dirname(os.path.dirname(jaxlib.__file__)))")
     for f in $(find $SP/jaxlib $SP/jax_plugins $SP/jax_cuda* -name '*.so*' 2>/dev/null); do strings $f | grep -oE 'xla_gpu_[a-z0-9_]*(split|gemm|autotun|command_buffer)[a-z0-9_]*'; done | sort -u > $OUT/xla_flags.txt; wc -l $OUT/xla_flags.txt

@@ -1193,19 +1193,30 @@ def run_gpu_steps(tmp_path, device: str, *step: str):
 def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
     from benchmarks.brax_parity import has_diagnostics
 
-    h100, _, repo = run_gpu_steps(tmp_path, "NVIDIA H100 80GB HBM3", "auto")
+    h100, out, repo = run_gpu_steps(tmp_path, "NVIDIA H100 80GB HBM3", "auto")
     assert h100.returncode == 0, h100.stderr
-    assert "experiments.transfer --pairs walker1 --algos o2v ppo --seeds 10" in h100.stdout
+    assert f"benchmarks.throughput --sweep base --algos ppo o2v dac --out-dir {out}" in h100.stdout
+    assert "experiments.transfer" not in h100.stdout and "brax_parity" not in h100.stdout
     # the parity step is done: the H100 record has three seeds a side, Brax's with diagnostics, and a summary
     # (session 58); while it lacked ours, auto on an H100 ran them (session 55 found it running seeds all skipped)
     parity = json.loads((repo / "benchmarks/results/brax_parity.json").read_text())
     assert parity["device"].startswith("NVIDIA H100") and parity["summary"]["device"] == parity["device"]
     assert len(parity["results"]["ours"]) == 3
     assert len(parity["results"]["brax"]) == 3 and all(map(has_diagnostics, parity["results"]["brax"].values()))
-    # and the walker pair is still to do on a GPU: once its rows are there, auto must point at the next step
+    # so is the transfer step: every pair has a staggered GPU row per agent (session 59), read in its tasks' last 10%
     transfer = json.loads((repo / "experiments/results/transfer.json").read_text())
-    assert not {"walker1/o2v@gpu", "walker1/ppo@gpu"} & set(transfer["pairs"]), "walker1 is done: move auto on"
-    assert "fish/o2v@gpu" in transfer["pairs"]  # the keys are PAIR/ALGO@gpu, so the check above can fail
+    for pair in ("cartpole", "reacher", "cheetah", "fish", "walker1", "walker2"):
+        for algo in ("o2v", "ppo", "dac"):
+            row = transfer["summary"][pair][f"{algo}@gpu"]
+            assert row["n"] == 10 and row["task1_early_step"] is None and row["task2_early_step"] is None, (pair, algo)
+    # and the base sweep is still to do in one process: the H100 record's O2V row predates the dated rows (its Brax
+    # row is another session's); once a dated one is there, auto must point at the next step
+    throughput = json.loads((repo / "benchmarks/results/throughput-nvidia-h100-80gb-hbm3.json").read_text())
+    o2v = [r for r in throughput if r["name"] == "ours_o2v" and (r["num_envs"], r["num_options"], r["num_seeds"]) ==
+           (4096, 4, 1)]
+    assert len(o2v) == 1 and "date" not in o2v[0], "the H100 base sweep ran: move auto on"
+    # the step seeds $OUT with this card's record, so the sweep's rows join its other rows
+    assert json.loads((out / "throughput-nvidia-h100-80gb-hbm3.json").read_text()) == throughput
 
     h200, _, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "auto")
     assert h200.returncode == 0, h200.stderr
@@ -1219,7 +1230,8 @@ def test_gpu_steps_bring_back_only_their_own_runs_metrics(tmp_path, monkeypatch)
     # a warm machine's runs dirs still hold earlier calls' runs, and a call brings back at most 8 files: session 58
     # lost a side file (t.json) when the metrics of an earlier pair's runs filled the slots
     runs = tmp_path / "runs"
-    for name in ("reacher-o2v", "reacher-ppo", "cheetah-o2v", "fish-ppo", "halfcheetah-ppo", "humanoidstandup-ppoc"):
+    for name in ("reacher-o2v", "reacher-o2v-frozen", "reacher-ppo", "reacher-ppoc", "cheetah-o2v", "fish-ppo",
+                 "halfcheetah-ppo", "halfcheetah-ppoc", "humanoidstandup-ppoc"):
         (runs / name).mkdir(parents=True)
         (runs / name / "metrics.jsonl").write_text(name)
     monkeypatch.setenv("TRUNS", str(runs))
@@ -1228,10 +1240,11 @@ def test_gpu_steps_bring_back_only_their_own_runs_metrics(tmp_path, monkeypatch)
     transfer, out, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "tr", "reacher")
     assert transfer.returncode == 0, transfer.stderr
     assert f"--pairs reacher --algos o2v dac --seeds 10 --out {out}/t.json --runs-dir {runs}" in transfer.stdout
-    assert sorted(p.name for p in out.iterdir()) == ["reacher-o2v.metrics.jsonl", "reacher-ppo.metrics.jsonl"]
+    # its agents' runs and their variants (o2v-frozen), not the pair's other agents' from an earlier call (ppo, ppoc)
+    assert sorted(p.name for p in out.iterdir()) == ["reacher-o2v-frozen.metrics.jsonl", "reacher-o2v.metrics.jsonl"]
     assert (out / "reacher-o2v.metrics.jsonl").read_text() == "reacher-o2v"
 
-    # the same for a paper-protocol step: its task's runs alone
+    # the same for a paper-protocol step: its task's runs of its agents alone (not halfcheetah-ppoc)
     (tmp_path / "m1m").mkdir()
     protocol, out, _ = run_gpu_steps(tmp_path / "m1m", "NVIDIA H200", "hc", "ppo")
     assert protocol.returncode == 0, protocol.stderr
