@@ -2,6 +2,7 @@
 
     python -m benchmarks.throughput                      # the base comparison at 4096 envs (GPU)
     python -m benchmarks.throughput --sweep envs options seeds
+    python -m benchmarks.throughput --sweep options seeds envs --missing   # in this order, only what the record lacks
     python -m benchmarks.throughput --cpu-sizes --sweep base envs options seeds   # small sizes for a CPU
 
 Every trainer row: compile time apart from run time (our chunk is compiled ahead of time; for
@@ -195,8 +196,16 @@ def measure_brax(env_name: str, num_envs: int, sizes: dict) -> dict:
 
 
 def run_sweeps(args, sizes, out_dir: Path) -> list[dict]:
+    """The sweeps in the order given; with `args.missing`, only the rows this device's record lacks."""
     env, base = args.env, sizes["base_envs"]
     rows = []
+    have = recorded_keys(out_dir, device_info()[0]) if getattr(args, "missing", False) else set()
+
+    def wanted(name, num_envs, num_options=0, num_seeds=1) -> bool:
+        if (name, env, num_envs, num_options, num_seeds) not in have:
+            return True
+        print(f"skip {name} envs={num_envs} K={num_options} seeds={num_seeds}: in the record (--missing)", flush=True)
+        return False
 
     def add(r):
         # rows from earlier runs stay in the file beside this run's: the date says which ran together
@@ -207,35 +216,49 @@ def run_sweeps(args, sizes, out_dir: Path) -> list[dict]:
         rows.append(r)
         write([r], out_dir)  # row by row: a call cut off by its time limit keeps what it measured
 
+    def ours(algo, num_envs, num_options, num_seeds, **kw):
+        if wanted(f"ours_{algo}", num_envs, num_options if algo != "ppo" else 0, num_seeds):
+            add(measure_ours(algo, env, num_envs, num_options, num_seeds, sizes, **kw))
+
+    def raw(num_envs, random_actions=True):
+        if wanted(f"mjx_{'random' if random_actions else 'zero'}", num_envs):
+            add(measure_env(env, num_envs, steps, random_actions=random_actions))
+
     steps = 8 * sizes["chunk_iterations"] * 5
-    if "base" in args.sweep:
-        if "zero" in args.algos:
-            add(measure_env(env, base, steps, random_actions=False))
-        add(measure_env(env, base, steps, random_actions=True))
-        if not args.no_brax:
-            add(measure_brax(env, base, sizes))
-        for algo in ("ppo", "o2v", "dac"):
-            if algo in args.algos:
-                add(measure_ours(algo, env, base, 4, 1, sizes, breakdown=True))
-        if "braxnet" in args.algos:
-            add(measure_ours("ppo", env, base, 4, 1, sizes, breakdown=True, brax_networks=True))
-        if "o2vtree" in args.algos:
-            add(measure_ours("o2v", env, base, 4, 1, sizes, breakdown=True, update_carry="tree"))
-    if "envs" in args.sweep:
-        for n in sizes["envs"]:
-            add(measure_env(env, n, steps, random_actions=True))
-            add(measure_ours("o2v", env, n, 4, 1, sizes))
-    if "options" in args.sweep:
-        # O2V's curve first: its K=64 / K=4 ratio is the target, DAC's curve the comparison.
-        for algo in args.options_algos:
-            for k in sizes["options"]:
-                add(measure_ours(algo, env, base, k, 1, sizes))
-    if "seeds" in args.sweep:
-        # seed_envs: envs per seed; at 4096 one seed already fills a GPU, so the >= 10x target
-        # for 16 seeds is about small per-seed batches (the paper protocol runs 256).
-        for s in sizes["seeds"]:
-            add(measure_ours("o2v", env, sizes.get("seed_envs", base), 4, s, sizes))
+    for sweep in args.sweep:
+        if sweep == "base":
+            if "zero" in args.algos:
+                raw(base, random_actions=False)
+            raw(base)
+            if not args.no_brax and wanted("brax_ppo", base):
+                add(measure_brax(env, base, sizes))
+            for algo in ("ppo", "o2v", "dac"):
+                if algo in args.algos:
+                    ours(algo, base, 4, 1, breakdown=True)
+            if "braxnet" in args.algos:
+                add(measure_ours("ppo", env, base, 4, 1, sizes, breakdown=True, brax_networks=True))
+            if "o2vtree" in args.algos:
+                add(measure_ours("o2v", env, base, 4, 1, sizes, breakdown=True, update_carry="tree"))
+        elif sweep == "envs":
+            for n in sizes["envs"]:
+                raw(n)
+                ours("o2v", n, 4, 1)
+        elif sweep == "options":
+            # O2V's curve first: its K=64 / K=4 ratio is the target, DAC's curve the comparison.
+            for algo in args.options_algos:
+                for k in sizes["options"]:
+                    ours(algo, base, k, 1)
+        elif sweep == "seeds":
+            # seed_envs: envs per seed; at 4096 one seed already fills a GPU, so the >= 10x target
+            # for 16 seeds is about small per-seed batches (the paper protocol runs 256).
+            for n_seeds in sizes["seeds"]:
+                ours("o2v", sizes.get("seed_envs", base), 4, n_seeds)
     return rows
+
+
+def recorded_keys(out_dir: Path, device: str) -> set[tuple]:
+    path = device_path(out_dir, "throughput", device)
+    return {key(r) for r in json.loads(path.read_text())} if path.exists() else set()
 
 
 def key(r: dict) -> tuple:
@@ -310,6 +333,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed-envs", type=int, default=None, help="envs per seed in the seeds sweep (default: the base)")
     p.add_argument("--plot", action="store_true", help="also draw the PNG (needs matplotlib)")
     p.add_argument("--out-dir", default="benchmarks/results")
+    p.add_argument("--missing", action="store_true",
+                   help="measure only the rows that this device's record in --out-dir lacks (a cut call's sweeps "
+                        "go on where they stopped)")
     args = p.parse_args(argv)
     from o2v_jax.xla_setup import serialise_cpu_lapack_for
 
@@ -337,6 +363,9 @@ def main(argv=None) -> int:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = run_sweeps(args, sizes, out)
+    if not rows:
+        print("nothing to measure: the record has every row of these sweeps (--missing)")
+        return 0
     path = write(rows, out)
     if args.plot:
         plot(path)

@@ -72,13 +72,20 @@ case "$STEP:$DEV" in
   # (reacher dac, session 25: $OUT starts empty, so name only the cut agent); ALGOS picks the agents
   tr:*) timeout ${T:-540} python -m experiments.transfer --pairs ${2:-cheetah} --algos ${ALGOS:-o2v dac} --seeds 10 --out $OUT/t.json --runs-dir ${TRUNS:-/tmp/truns}
         keep_metrics ${TRUNS:-/tmp/truns} ${2:-cheetah}- ${ALGOS:-o2v dac} ;;
-  # issue 4: raw MJX, Brax's PPO and our ppo / o2v / dac at ant's 4,096 envs in one process, so that every ratio
-  # is of one run (session 12's H200 base sweep took two calls with the seeds and options sweeps); seeded from this
-  # card's committed record, whose other rows it keeps, and written row by row, so a cut call keeps what it measured
+  # issue 4, seeded from this card's committed record, whose other rows it keeps, and written row by row, so a cut
+  # call keeps what it measured. tp base: raw MJX, Brax's PPO and our ppo / o2v / dac at ant's 4,096 envs in one
+  # process, so that every ratio is of one run. tp fill: the points of the K, seeds (256 envs each) and num_envs
+  # sweeps that the record lacks (session 59: the H200's lacks K=32 and DAC's 2 and 8, 4 seeds, and 1,024-32,768
+  # envs; ~50 s a row), in that order; a cut call's rerun goes on where it stopped
   tp:*)
     F=$(python -c "from benchmarks.results_file import device_path; print(device_path('benchmarks/results', 'throughput', '$DEV'))")
     [ -f "$F" ] && cp "$F" $OUT/
-    timeout ${T:-560} python -m benchmarks.throughput --sweep ${2:-base} --algos ${ALGOS:-ppo o2v dac} --out-dir $OUT ;;
+    case "${2:-base}" in
+      base) timeout ${T:-560} python -m benchmarks.throughput --sweep base --algos ${ALGOS:-ppo o2v dac} --out-dir $OUT ;;
+      fill) timeout ${T:-560} python -m benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 --seed-envs 256 \
+              --no-brax --missing --out-dir $OUT ;;
+      *) echo "tp base|fill, not $2"; exit 2 ;;
+    esac ;;
   flags:*)
     SP=$(python -c "import jaxlib,os;print(os.path.dirname(os.path.dirname(jaxlib.__file__)))")
     for f in $(find $SP/jaxlib $SP/jax_plugins $SP/jax_cuda* -name '*.so*' 2>/dev/null); do strings $f | grep -oE 'xla_gpu_[a-z0-9_]*(split|gemm|autotun|command_buffer)[a-z0-9_]*'; done | sort -u > $OUT/xla_flags.txt; wc -l $OUT/xla_flags.txt

@@ -198,6 +198,40 @@ def test_throughput_base_sweep_measures_o2v_with_each_update_carry(monkeypatch, 
     assert calls == [("o2v", "flat"), ("o2v", "tree")]
 
 
+def test_throughput_missing_measures_only_what_the_record_lacks_in_the_sweeps_order(monkeypatch, tmp_path):
+    """--missing: a sweep cut by a call's time limit goes on from the rows this device's record already has."""
+    from benchmarks import throughput
+
+    calls = []
+    monkeypatch.setattr(throughput, "measure_ours", lambda algo, env, n, k, seeds, sizes, **kw: calls.append(
+        (algo, n, k, seeds)) or {"name": algo})
+    monkeypatch.setattr(throughput, "measure_env", lambda env, n, steps, random_actions: calls.append(
+        ("raw", n)) or {"name": "raw"})
+    monkeypatch.setattr(throughput, "write", lambda rows, out_dir: tmp_path / "t.json")
+    # recorded: o2v at 8 envs, DAC's K=64 at the base size (128 on a CPU), raw stepping at 16 envs, 16 seeds of 4 envs;
+    # the same configurations at other sizes (o2v K=64 at 8 envs, 2 seeds) do not count
+    recorded = [("ours_o2v", 8, 4, 1), ("ours_dac", 128, 64, 1), ("mjx_random", 16, 0, 1), ("ours_o2v", 4, 4, 16),
+                ("ours_o2v", 8, 64, 1), ("ours_o2v", 4, 4, 2)]
+    record = [{"name": n, "env": "ant", "num_envs": e, "num_options": k, "num_seeds": s} for n, e, k, s in recorded]
+    record.append({"name": "ours_o2v", "env": "hopper", "num_envs": 16, "num_options": 4, "num_seeds": 1})
+    throughput.device_path(tmp_path, "throughput", throughput.device_info()[0]).write_text(json.dumps(record))
+    args = ["--cpu-sizes", "--no-brax", "--out-dir", str(tmp_path), "--sweep", "seeds", "options", "envs",
+            "--seeds", "1", "16", "--seed-envs", "4", "--options", "4", "64", "--envs", "8", "16"]
+    assert throughput.main(args + ["--missing"]) == 0
+    assert calls == [("o2v", 4, 4, 1),  # the seeds sweep first, as asked
+                     ("o2v", 128, 4, 1), ("o2v", 128, 64, 1), ("dac", 128, 4, 1),
+                     ("raw", 8), ("o2v", 16, 4, 1)]  # hopper's row is another env's
+    calls.clear()
+    assert throughput.main(args) == 0  # without --missing every row is measured again
+    assert len(calls) == 2 + 4 + 4
+    calls.clear()
+    for row in [("ours_o2v", 4, 4, 1), ("ours_o2v", 128, 4, 1), ("ours_o2v", 128, 64, 1), ("ours_dac", 128, 4, 1),
+                ("mjx_random", 8, 0, 1), ("ours_o2v", 16, 4, 1)]:
+        record.append(dict(zip(("name", "num_envs", "num_options", "num_seeds"), row), env="ant"))
+    throughput.device_path(tmp_path, "throughput", throughput.device_info()[0]).write_text(json.dumps(record))
+    assert throughput.main(args + ["--missing"]) == 0 and calls == []  # nothing left: no write of no rows
+
+
 def test_throughput_file_merges_rows_by_configuration(tmp_path):
     from benchmarks.throughput import write
 

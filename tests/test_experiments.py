@@ -1252,6 +1252,17 @@ def test_gpu_steps_bring_back_only_their_own_runs_metrics(tmp_path, monkeypatch)
     assert sorted(p.name for p in out.iterdir()) == ["halfcheetah-ppo.metrics.jsonl"]
 
 
+def test_gpu_steps_throughput_fill_goes_on_from_the_cards_own_record(tmp_path):
+    fill, out, repo = run_gpu_steps(tmp_path, "NVIDIA H200", "tp", "fill")
+    assert fill.returncode == 0, fill.stderr
+    assert "benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 --seed-envs 256 --no-brax --missing" in fill.stdout
+    record = repo / "benchmarks/results/throughput-nvidia-h200.json"
+    assert (out / record.name).read_text() == record.read_text()  # what --missing reads, so the sweep skips its rows
+    (tmp_path / "x").mkdir()
+    bad, _, _ = run_gpu_steps(tmp_path / "x", "NVIDIA H200", "tp", "everything")
+    assert bad.returncode == 2 and "tp base|fill" in bad.stdout
+
+
 def test_gpu_steps_seed_a_record_only_from_one_of_the_same_card(tmp_path):
     same, out_same, repo = run_gpu_steps(tmp_path, "NVIDIA H200", "bs", "humanoid")
     record = json.loads((repo / "experiments/results/brax_scale.json").read_text())
