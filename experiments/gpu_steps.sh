@@ -76,7 +76,8 @@ case "$STEP:$DEV" in
   # call keeps what it measured. tp base: raw MJX, Brax's PPO and our ppo / o2v / dac at ant's 4,096 envs in one
   # process, so that every ratio is of one run. tp fill: the points of the K, seeds (256 envs each) and num_envs
   # sweeps that the record lacks (session 59: the H200's lacks K=32 and DAC's 2 and 8, 4 seeds, and 1,024-32,768
-  # envs; ~50 s a row), in that order; a cut call's rerun goes on where it stopped
+  # envs; ~50 s a row), in that order; a cut call's rerun goes on where it stopped once $OUT's file is copied to
+  # benchmarks/results (a later call's $OUT starts from the committed record)
   tp:*)
     F=$(python -c "from benchmarks.results_file import device_path; print(device_path('benchmarks/results', 'throughput', '$DEV'))")
     [ -f "$F" ] && cp "$F" $OUT/
