@@ -235,9 +235,9 @@ def run_sweeps(args, sizes, out_dir: Path) -> list[dict]:
             for algo in ("ppo", "o2v", "dac"):
                 if algo in args.algos:
                     ours(algo, base, 4, 1, breakdown=True)
-            if "braxnet" in args.algos:
+            if "braxnet" in args.algos and wanted("ours_ppo_braxnet", base):
                 add(measure_ours("ppo", env, base, 4, 1, sizes, breakdown=True, brax_networks=True))
-            if "o2vtree" in args.algos:
+            if "o2vtree" in args.algos and wanted("ours_o2v_tree", base, 4):
                 add(measure_ours("o2v", env, base, 4, 1, sizes, breakdown=True, update_carry="tree"))
         elif sweep == "envs":
             for n in sizes["envs"]:
