@@ -67,6 +67,19 @@ def row(name, algo, env, num_envs, num_options, num_seeds, compile_s, sps_steady
             "device_peak_bytes": peak_device_bytes(), "device": kind, "jax_version": version, **extra}
 
 
+def env_row_name(random_actions: bool) -> str:
+    return f"mjx_{'random' if random_actions else 'zero'}"
+
+
+def ours_row_name(algo: str, brax_networks: bool = False, update_carry: str = "flat") -> str:
+    return f"ours_{algo}" + ("_braxnet" if brax_networks else "") + ("_tree" if update_carry == "tree" else "")
+
+
+def row_options(algo: str, num_options: int) -> int:
+    """The K a row records: flat PPO has no options, whatever K the sweep passed."""
+    return num_options if algo != "ppo" else 0
+
+
 def measure_env(env_name: str, num_envs: int, steps: int, random_actions: bool, repeats: int = 3) -> dict:
     """Raw stepping of the training-wrapped env (auto-reset included), scanned, no learning."""
     import jax
@@ -98,8 +111,7 @@ def measure_env(env_name: str, num_envs: int, steps: int, random_actions: bool, 
         state = jax.block_until_ready(compiled(state, jax.random.PRNGKey(2 + i)))
         times.append(time.perf_counter() - t)
     overall = (repeats + 1) * steps * num_envs / (time.perf_counter() - t0)
-    name = f"mjx_{'random' if random_actions else 'zero'}"
-    return row(name, "env", env_name, num_envs, 0, 1, compile_s, steps * num_envs / np.median(times), overall,
+    return row(env_row_name(random_actions), "env", env_name, num_envs, 0, 1, compile_s, steps * num_envs / np.median(times), overall,
                program_bytes(compiled), ms_per_batched_step=round(1e3 * np.median(times) / steps, 3))
 
 
@@ -138,8 +150,8 @@ def measure_ours(algo: str, env_name: str, num_envs: int, num_options: int, num_
     extra = {"rollout_ms": None, "iteration_ms": round(iteration_ms, 3)}
     if breakdown:
         extra["rollout_ms"] = round(rollout_ms(trainer, state), 3)
-    name = f"ours_{algo}" + ("_braxnet" if brax_networks else "") + ("_tree" if update_carry == "tree" else "")
-    return row(name, algo, env_name, num_envs, num_options if algo != "ppo" else 0, num_seeds, compile_s,
+    return row(ours_row_name(algo, brax_networks, update_carry), algo, env_name, num_envs,
+               row_options(algo, num_options), num_seeds, compile_s,
                per_chunk / np.median(times[1:] or times), overall, mem, init_s=round(t_init, 2),
                unroll_length=unroll, first_chunk_s=round(times[0], 3), **extra)
 
@@ -199,7 +211,7 @@ def run_sweeps(args, sizes, out_dir: Path) -> list[dict]:
     """The sweeps in the order given; with `args.missing`, only the rows this device's record lacks."""
     env, base = args.env, sizes["base_envs"]
     rows = []
-    have = recorded_keys(out_dir, device_info()[0]) if getattr(args, "missing", False) else set()
+    have = recorded_keys(out_dir, device_info()[0]) if args.missing else set()
 
     def wanted(name, num_envs, num_options=0, num_seeds=1) -> bool:
         if (name, env, num_envs, num_options, num_seeds) not in have:
@@ -216,12 +228,14 @@ def run_sweeps(args, sizes, out_dir: Path) -> list[dict]:
         rows.append(r)
         write([r], out_dir)  # row by row: a call cut off by its time limit keeps what it measured
 
-    def ours(algo, num_envs, num_options, num_seeds, **kw):
-        if wanted(f"ours_{algo}", num_envs, num_options if algo != "ppo" else 0, num_seeds):
-            add(measure_ours(algo, env, num_envs, num_options, num_seeds, sizes, **kw))
+    def ours(algo, num_envs, num_options, num_seeds, brax_networks=False, update_carry="flat", **kw):
+        if wanted(ours_row_name(algo, brax_networks, update_carry), num_envs, row_options(algo, num_options),
+                  num_seeds):
+            add(measure_ours(algo, env, num_envs, num_options, num_seeds, sizes, brax_networks=brax_networks,
+                             update_carry=update_carry, **kw))
 
     def raw(num_envs, random_actions=True):
-        if wanted(f"mjx_{'random' if random_actions else 'zero'}", num_envs):
+        if wanted(env_row_name(random_actions), num_envs):
             add(measure_env(env, num_envs, steps, random_actions=random_actions))
 
     steps = 8 * sizes["chunk_iterations"] * 5
@@ -235,10 +249,10 @@ def run_sweeps(args, sizes, out_dir: Path) -> list[dict]:
             for algo in ("ppo", "o2v", "dac"):
                 if algo in args.algos:
                     ours(algo, base, 4, 1, breakdown=True)
-            if "braxnet" in args.algos and wanted("ours_ppo_braxnet", base):
-                add(measure_ours("ppo", env, base, 4, 1, sizes, breakdown=True, brax_networks=True))
-            if "o2vtree" in args.algos and wanted("ours_o2v_tree", base, 4):
-                add(measure_ours("o2v", env, base, 4, 1, sizes, breakdown=True, update_carry="tree"))
+            if "braxnet" in args.algos:
+                ours("ppo", base, 4, 1, breakdown=True, brax_networks=True)
+            if "o2vtree" in args.algos:
+                ours("o2v", base, 4, 1, breakdown=True, update_carry="tree")
         elif sweep == "envs":
             for n in sizes["envs"]:
                 raw(n)
