@@ -207,16 +207,24 @@ def measure_brax(env_name: str, num_envs: int, sizes: dict) -> dict:
                sps_per_epoch=[round(s, 1) for s in sps])
 
 
-def run_sweeps(args, sizes, out_dir: Path) -> list[dict]:
-    """The sweeps in the order given; with `args.missing`, only the rows this device's record lacks."""
+def run_sweeps(args, sizes, out_dir: Path, plan_for: str | None = None) -> list:
+    """The sweeps in the order given; with `args.missing`, only the rows this device's record lacks.
+
+    With `plan_for` (a device name) nothing is measured: the keys of the rows that device's record lacks come back,
+    in the order a `--missing` run would measure them."""
     env, base = args.env, sizes["base_envs"]
     rows = []
-    have = recorded_keys(out_dir, device_info()[0]) if args.missing else set()
+    have = recorded_keys(out_dir, plan_for or device_info()[0]) if args.missing or plan_for else set()
 
     def wanted(name, num_envs, num_options=0, num_seeds=1) -> bool:
         if (name, env, num_envs, num_options, num_seeds) not in have:
+            if plan_for:
+                rows.append((name, env, num_envs, num_options, num_seeds))
+                return False
             return True
-        print(f"skip {name} envs={num_envs} K={num_options} seeds={num_seeds}: in the record (--missing)", flush=True)
+        if not plan_for:
+            print(f"skip {name} envs={num_envs} K={num_options} seeds={num_seeds}: in the record (--missing)",
+                  flush=True)
         return False
 
     def add(r):
@@ -322,6 +330,10 @@ def plot(path: Path) -> None:
         if pts:
             b.plot(*zip(*pts), marker="o", label=name)
     b.set(xscale="log", xlabel="options K", ylabel="steady env steps/s", title=f"SPS vs K ({base} envs)")
+    # log-scale minor labels overlap over 2..64; label the K values themselves
+    ks = sorted({r["num_options"] for r in rows if r["name"] in ("ours_o2v", "ours_dac") and r["num_envs"] == base})
+    b.set_xticks(ks, [str(k) for k in ks])
+    b.minorticks_off()
     b.legend()
     fig.suptitle(rows[0]["device"])
     fig.tight_layout()
@@ -350,6 +362,9 @@ def main(argv=None) -> int:
     p.add_argument("--missing", action="store_true",
                    help="measure only the rows that this device's record in --out-dir lacks (a cut call's sweeps "
                         "go on where they stopped)")
+    p.add_argument("--plan-for", metavar="DEVICE", default=None,
+                   help="measure nothing: list the rows that DEVICE's record in --out-dir lacks, at GPU sizes "
+                        "(what `--missing` would measure on that card), one per line")
     args = p.parse_args(argv)
     from o2v_jax.xla_setup import serialise_cpu_lapack_for
 
@@ -365,7 +380,8 @@ def main(argv=None) -> int:
         return 2
     import jax
 
-    sizes = dict(CPU_SIZES if args.cpu_sizes or jax.default_backend() == "cpu" else GPU_SIZES)
+    gpu = not args.cpu_sizes and (args.plan_for is not None or jax.default_backend() != "cpu")
+    sizes = dict(GPU_SIZES if gpu else CPU_SIZES)
     if args.options:
         sizes["options"] = tuple(args.options)
     if args.envs:
@@ -376,6 +392,12 @@ def main(argv=None) -> int:
         sizes["seed_envs"] = args.seed_envs
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    if args.plan_for:
+        lacking = run_sweeps(args, sizes, out, plan_for=args.plan_for)
+        for name, env, num_envs, k, seeds in lacking:
+            print(f"{name} env={env} envs={num_envs} K={k} seeds={seeds}")
+        print(f"{len(lacking)} rows lacking in {device_path(out, 'throughput', args.plan_for)}")
+        return 0
     rows = run_sweeps(args, sizes, out)
     if not rows:
         print("nothing to measure: the record has every row of these sweeps (--missing)")

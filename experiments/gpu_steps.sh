@@ -1,5 +1,5 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: tp base (issue 4) on an H100, else bs halfcheetah.
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: tp fill (issue 4) on an H100, else bs halfcheetah.
 # Since session 51 the GPU protocol staggers episode starts (presets.paper), so that a GPU row's final return
 # comes from its last 10% as a CPU row's does; every GPU row before it is stale (`--todo` lists them).
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
@@ -18,12 +18,13 @@ else
 fi
 echo "device: $DEV"
 STEP=${1:-auto}
-# auto names the next step for the card it got: on an H100 issue 4's base sweep in one process (that record's
-# O2V and Brax rows came from different sessions' processes; issue 3's parity record is complete since session 58,
-# issue 7's transfer rows since session 59), else issue 6's Brax-scale halfcheetah (20M steps at 2,048 envs,
-# ~20 ms per physics step: ~205 s of physics per run; its record is an H200's)
+# auto names the next step for the card it got: on an H100 the sweep points its throughput record lacks
+# (`python -m benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 --seed-envs 256 --plan-for "NVIDIA H100
+# 80GB HBM3"` lists them; the base sweep ran in one process in session 60, issue 3's parity record is complete since
+# session 58, issue 7's transfer rows since session 59), else issue 6's Brax-scale halfcheetah (20M steps at 2,048
+# envs, ~20 ms per physics step: ~205 s of physics per run; its record is an H200's)
 if [ "$STEP" = auto ]; then
-  case "$DEV" in *H100*) set -- tp base ;; *) set -- bs halfcheetah ;; esac
+  case "$DEV" in *H100*) set -- tp fill ;; *) set -- bs halfcheetah ;; esac
   STEP=$1; echo "auto: $* ${ALGOS:-}"
 fi
 # keep_metrics DIR PREFIX ALGO...: each run's metrics.jsonl (losses, entropies, option usage per log point) comes
@@ -74,10 +75,10 @@ case "$STEP:$DEV" in
         keep_metrics ${TRUNS:-/tmp/truns} ${2:-cheetah}- ${ALGOS:-o2v dac} ;;
   # issue 4, seeded from this card's committed record, whose other rows it keeps, and written row by row, so a cut
   # call keeps what it measured. tp base: raw MJX, Brax's PPO and our ppo / o2v / dac at ant's 4,096 envs in one
-  # process, so that every ratio is of one run. tp fill: the points of the K, seeds (256 envs each) and num_envs
-  # sweeps that the record lacks (session 59: the H200's lacks K=32 and DAC's 2 and 8, 4 seeds, and 1,024-32,768
-  # envs; ~50 s a row), in that order; a cut call's rerun goes on where it stopped once $OUT's file is copied to
-  # benchmarks/results (a later call's $OUT starts from the committed record)
+  # process, so that every ratio is of one run (H100: session 60, 481 s). tp fill: the points of the K, seeds (256
+  # envs each) and num_envs sweeps that the record lacks (session 60: the H200's lacks 11, the H100's 8 after six in
+  # 470 s; `--plan-for CARD` lists them), in that order; a cut call's rerun goes on where it stopped once $OUT's
+  # file is copied to benchmarks/results (a later call's $OUT starts from the committed record)
   tp:*)
     F=$(python -c "from benchmarks.results_file import device_path; print(device_path('benchmarks/results', 'throughput', '$DEV'))")
     [ -f "$F" ] && cp "$F" $OUT/

@@ -198,7 +198,7 @@ def test_throughput_base_sweep_measures_o2v_with_each_update_carry(monkeypatch, 
     assert calls == [("o2v", "flat"), ("o2v", "tree")]
 
 
-def test_throughput_missing_measures_only_what_the_record_lacks_in_the_sweeps_order(monkeypatch, tmp_path):
+def test_throughput_missing_measures_only_what_the_record_lacks_in_the_sweeps_order(monkeypatch, tmp_path, capsys):
     """--missing: a sweep cut by a call's time limit goes on from the rows this device's record already has."""
     from benchmarks import throughput
 
@@ -221,7 +221,16 @@ def test_throughput_missing_measures_only_what_the_record_lacks_in_the_sweeps_or
     assert calls == [("o2v", 4, 4, 1),  # the seeds sweep first, as asked
                      ("o2v", 128, 4, 1), ("o2v", 128, 64, 1), ("dac", 128, 4, 1),
                      ("raw", 8), ("o2v", 16, 4, 1)]  # hopper's row is another env's
+    # --plan-for lists those rows for another card's record in the same order, measuring nothing on this one
+    throughput.device_path(tmp_path, "throughput", "Other Card 9").write_text(json.dumps(record))
     calls.clear()
+    capsys.readouterr()
+    assert throughput.main(args + ["--plan-for", "Other Card 9"]) == 0 and calls == []
+    planned = capsys.readouterr().out.splitlines()
+    assert planned == ["ours_o2v env=ant envs=4 K=4 seeds=1", "ours_o2v env=ant envs=128 K=4 seeds=1",
+                       "ours_o2v env=ant envs=128 K=64 seeds=1", "ours_dac env=ant envs=128 K=4 seeds=1",
+                       "mjx_random env=ant envs=8 K=0 seeds=1", "ours_o2v env=ant envs=16 K=4 seeds=1",
+                       f"6 rows lacking in {tmp_path / 'throughput-other-card-9.json'}"]
     assert throughput.main(args) == 0  # without --missing every row is measured again
     assert len(calls) == 2 + 4 + 4
     calls.clear()

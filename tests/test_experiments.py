@@ -1190,12 +1190,13 @@ def run_gpu_steps(tmp_path, device: str, *step: str):
     return done, out, repo
 
 
-def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
+def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path, capsys):
     from benchmarks.brax_parity import has_diagnostics
 
     h100, out, repo = run_gpu_steps(tmp_path, "NVIDIA H100 80GB HBM3", "auto")
     assert h100.returncode == 0, h100.stderr
-    assert f"benchmarks.throughput --sweep base --algos ppo o2v dac --out-dir {out}" in h100.stdout
+    assert ("benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 --seed-envs 256 --no-brax --missing "
+            f"--out-dir {out}") in h100.stdout
     assert "experiments.transfer" not in h100.stdout and "brax_parity" not in h100.stdout
     # the parity step is done: the H100 record has three seeds a side, Brax's with diagnostics, and a summary
     # (session 58); while it lacked ours, auto on an H100 ran them (session 55 found it running seeds all skipped)
@@ -1209,12 +1210,19 @@ def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
         for algo in ("o2v", "ppo", "dac"):
             row = transfer["summary"][pair][f"{algo}@gpu"]
             assert row["n"] == 10 and row["task1_early_step"] is None and row["task2_early_step"] is None, (pair, algo)
-    # and the base sweep is still to do in one process: the H100 record's O2V row predates the dated rows (its Brax
-    # row is another session's); once a dated one is there, auto must point at the next step
+    # the base sweep ran in one process (session 60: every base row dated, one day); what is left are sweep points,
+    # and once the H100 record lacks none, auto must point at the next step
     throughput = json.loads((repo / "benchmarks/results/throughput-nvidia-h100-80gb-hbm3.json").read_text())
-    o2v = [r for r in throughput if r["name"] == "ours_o2v" and (r["num_envs"], r["num_options"], r["num_seeds"]) ==
-           (4096, 4, 1)]
-    assert len(o2v) == 1 and "date" not in o2v[0], "the H100 base sweep ran: move auto on"
+    base = {r["name"]: r.get("date") for r in throughput if (r["num_envs"], r["num_seeds"]) == (4096, 1)
+            and r["num_options"] in (0, 4) and r["name"] in ("mjx_random", "brax_ppo", "ours_ppo", "ours_o2v", "ours_dac")}
+    assert len(base) == 5 and None not in base.values() and len(set(base.values())) == 1, base
+    from benchmarks.throughput import main as throughput_main
+
+    capsys.readouterr()
+    assert throughput_main(["--sweep", "options", "seeds", "envs", "--seeds", "1", "4", "16", "--seed-envs", "256",
+                            "--out-dir", str(repo / "benchmarks/results"), "--plan-for", "NVIDIA H100 80GB HBM3"]) == 0
+    lacking = capsys.readouterr().out.splitlines()[:-1]
+    assert lacking, "the H100 record has every sweep point: move auto on"
     # the step seeds $OUT with this card's record, so the sweep's rows join its other rows
     assert json.loads((out / "throughput-nvidia-h100-80gb-hbm3.json").read_text()) == throughput
 
