@@ -32,7 +32,7 @@ CPU_SIZES = {"base_envs": 128, "envs": (32, 128, 512), "options": (2, 4, 16, 64)
              "chunks": 4, "chunk_iterations": 2, "eval_envs": 4}
 
 
-BASE_ROWS = ("zero", "ppo", "o2v", "dac", "braxnet", "o2vtree")
+BASE_ROWS = ("zero", "ppo", "o2v", "dac", "braxnet", "o2vtree", "o2vunroll")
 
 
 def device_info():
@@ -71,8 +71,9 @@ def env_row_name(random_actions: bool) -> str:
     return f"mjx_{'random' if random_actions else 'zero'}"
 
 
-def ours_row_name(algo: str, brax_networks: bool = False, update_carry: str = "flat") -> str:
-    return f"ours_{algo}" + ("_braxnet" if brax_networks else "") + ("_tree" if update_carry == "tree" else "")
+def ours_row_name(algo: str, brax_networks: bool = False, update_carry: str = "flat", update_unroll: int = 1) -> str:
+    return (f"ours_{algo}" + ("_braxnet" if brax_networks else "") + ("_tree" if update_carry == "tree" else "")
+            + (f"_unroll{update_unroll}" if update_unroll > 1 else ""))
 
 
 def row_options(algo: str, num_options: int) -> int:
@@ -116,7 +117,8 @@ def measure_env(env_name: str, num_envs: int, steps: int, random_actions: bool, 
 
 
 def measure_ours(algo: str, env_name: str, num_envs: int, num_options: int, num_seeds: int, sizes: dict,
-                 breakdown: bool = False, brax_networks: bool = False, update_carry: str = "flat") -> dict:
+                 breakdown: bool = False, brax_networks: bool = False, update_carry: str = "flat",
+                 update_unroll: int = 1) -> dict:
     import jax
 
     from o2v_jax import presets
@@ -128,6 +130,7 @@ def measure_ours(algo: str, env_name: str, num_envs: int, num_options: int, num_
     unroll = config.unroll_length
     config = replace(config, algo=algo, num_envs=num_envs, num_options=num_options, num_seeds=num_seeds,
                      iterations_per_chunk=sizes["chunk_iterations"], update_carry=update_carry,
+                     update_unroll=update_unroll,
                      total_steps=sizes["chunks"] * sizes["chunk_iterations"] * num_envs * unroll)
     trainer = make_train(config)
     t0 = time.perf_counter()
@@ -150,7 +153,7 @@ def measure_ours(algo: str, env_name: str, num_envs: int, num_options: int, num_
     extra = {"rollout_ms": None, "iteration_ms": round(iteration_ms, 3)}
     if breakdown:
         extra["rollout_ms"] = round(rollout_ms(trainer, state), 3)
-    return row(ours_row_name(algo, brax_networks, update_carry), algo, env_name, num_envs,
+    return row(ours_row_name(algo, brax_networks, update_carry, update_unroll), algo, env_name, num_envs,
                row_options(algo, num_options), num_seeds, compile_s,
                per_chunk / np.median(times[1:] or times), overall, mem, init_s=round(t_init, 2),
                unroll_length=unroll, first_chunk_s=round(times[0], 3), **extra)
@@ -236,11 +239,11 @@ def run_sweeps(args, sizes, out_dir: Path, plan_for: str | None = None) -> list:
         rows.append(r)
         write([r], out_dir)  # row by row: a call cut off by its time limit keeps what it measured
 
-    def ours(algo, num_envs, num_options, num_seeds, brax_networks=False, update_carry="flat", **kw):
-        if wanted(ours_row_name(algo, brax_networks, update_carry), num_envs, row_options(algo, num_options),
-                  num_seeds):
+    def ours(algo, num_envs, num_options, num_seeds, brax_networks=False, update_carry="flat", update_unroll=1, **kw):
+        if wanted(ours_row_name(algo, brax_networks, update_carry, update_unroll), num_envs,
+                  row_options(algo, num_options), num_seeds):
             add(measure_ours(algo, env, num_envs, num_options, num_seeds, sizes, brax_networks=brax_networks,
-                             update_carry=update_carry, **kw))
+                             update_carry=update_carry, update_unroll=update_unroll, **kw))
 
     def raw(num_envs, random_actions=True):
         if wanted(env_row_name(random_actions), num_envs):
@@ -261,6 +264,9 @@ def run_sweeps(args, sizes, out_dir: Path, plan_for: str | None = None) -> list:
                 ours("ppo", base, 4, 1, breakdown=True, brax_networks=True)
             if "o2vtree" in args.algos:
                 ours("o2v", base, 4, 1, breakdown=True, update_carry="tree")
+            if "o2vunroll" in args.algos:
+                for n in args.update_unroll:
+                    ours("o2v", base, 4, 1, breakdown=True, update_unroll=n)
         elif sweep == "envs":
             for n in sizes["envs"]:
                 raw(n)
@@ -350,7 +356,9 @@ def main(argv=None) -> int:
     p.add_argument("--algos", nargs="+", choices=BASE_ROWS, default=list(BASE_ROWS),
                    help="rows of the base sweep besides raw stepping with random actions and Brax PPO "
                         "(zero: raw stepping with zero actions; braxnet: our ppo with --preset brax; "
-                        "o2vtree: o2v with update_carry='tree')")
+                        "o2vtree: o2v with update_carry='tree'; o2vunroll: o2v with each --update-unroll)")
+    p.add_argument("--update-unroll", type=int, nargs="+", default=[4],
+                   help="minibatch steps per update-loop body of the o2vunroll rows (TrainConfig.update_unroll)")
     p.add_argument("--options", type=int, nargs="+", default=None, help="K values of the options sweep")
     p.add_argument("--options-algos", nargs="+", choices=("o2v", "dac"), default=["o2v", "dac"],
                    help="algorithms of the options sweep, in this order")
@@ -372,8 +380,9 @@ def main(argv=None) -> int:
     from o2v_jax.envs import ENV_NAMES
 
     counts = [*(args.options or ()), *(args.envs or ()), *(args.seeds or ())]
-    if any(k < 1 for k in counts) or (args.seed_envs is not None and args.seed_envs < 1):
-        print("error: --options, --envs, --seeds and --seed-envs take positive integers", file=sys.stderr)
+    if any(k < 1 for k in counts + args.update_unroll) or (args.seed_envs is not None and args.seed_envs < 1):
+        print("error: --options, --envs, --seeds, --seed-envs and --update-unroll take positive integers",
+              file=sys.stderr)
         return 2
     if args.env not in ENV_NAMES:
         print(f"error: unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}", file=sys.stderr)

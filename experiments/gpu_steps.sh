@@ -86,7 +86,11 @@ case "$STEP:$DEV" in
       base) timeout ${T:-560} python -m benchmarks.throughput --sweep base --algos ${ALGOS:-ppo o2v dac} --out-dir $OUT ;;
       fill) timeout ${T:-560} python -m benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 --seed-envs 256 \
               --no-brax --missing --out-dir $OUT ;;
-      *) echo "tp base|fill, not $2"; exit 2 ;;
+      # O2V with its update loop unrolled (TrainConfig.update_unroll) beside the rolled loop, in one process and
+      # into a side record ($OUT/unroll), so the card's record keeps its base sweep's same-process rows
+      unroll) timeout ${T:-560} python -m benchmarks.throughput --algos o2v o2vunroll --update-unroll ${UNROLL:-2 4 8} \
+                --no-brax --out-dir $OUT/unroll ;;
+      *) echo "tp base|fill|unroll, not $2"; exit 2 ;;
     esac ;;
   flags:*)
     SP=$(python -c "import jaxlib,os;print(os.path.dirname(os.path.dirname(jaxlib.__file__)))")

@@ -145,6 +145,10 @@ class TrainConfig:
     """What the minibatch loop carries: 'flat', the params as one vector [P] that the loss
     unravels (on a GPU, one slice copy per weight array and step: 22 of O2V's 199 launches);
     'tree', the param tree itself. Gradient clipping and Adam run on one flat vector in both."""
+    update_unroll: int = 1
+    """Minibatch steps per pass of the update loop's body (`lax.scan`'s unroll). Same steps in the
+    same order; on a GPU each loop iteration costs a launch of its own and XLA fuses only inside
+    one body, so >1 trades compile time for fewer, larger fusions (see benchmarks/README.md)."""
     iterations_per_chunk: int = 0
     """Iterations per jitted chunk between host logs; 0 picks about 20 log points per run."""
     seed: int = 0
@@ -330,6 +334,8 @@ def validate(config: TrainConfig) -> None:
                           "and a termination look the same)")
     if config.update_carry not in UPDATE_CARRIES:
         raise ConfigError(f"unknown update_carry {config.update_carry!r}; valid: {', '.join(UPDATE_CARRIES)}")
+    if config.update_unroll < 1:
+        raise ConfigError(f"update_unroll must be >= 1 (1: no unrolling), got {config.update_unroll}")
     if config.update_mode not in UPDATE_MODES:
         raise ConfigError(f"unknown update_mode {config.update_mode!r}; valid: {', '.join(UPDATE_MODES)}")
     if config.critic_pass and config.algo != "ppo":

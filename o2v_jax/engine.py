@@ -294,7 +294,7 @@ class Trainer:
         shuffled = sharding.constrain_batch(shuffled, self.mesh, axis=1)
         keys = jax.random.split(k_mb, cfg.num_minibatches)
         step = lambda c, xs: self.minibatch_step(groups, hparams, unravel, frozen_mask, c, xs)
-        return jax.lax.scan(step, carry, (shuffled, keys))
+        return jax.lax.scan(step, carry, (shuffled, keys), unroll=cfg.update_unroll)
 
     def update(self, params, opt_state, batch: Minibatch, hparams, key):
         if self.config.update_mode == "joint":

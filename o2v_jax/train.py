@@ -20,7 +20,7 @@ _CONFIG_FLAGS = {
     "episode_length": int, "action_repeat": int, "num_options": int, "embed_dim": int, "num_heads": int,
     "ff_dim": int, "dropout": float, "iterations_per_chunk": int, "seed": int, "num_seeds": int, "first_seed": int,
     "gae_horizon": int, "max_action_std": float, "obs_clip": float, "solver_iterations": int,
-    "solver_ls_iterations": int,
+    "solver_ls_iterations": int, "update_unroll": int,
 }
 # flags with choices that set the TrainConfig field of the same name
 _CHOICE_FLAGS = ("critic_activation", "actor_activation", "kernel_init", "o2v_init", "update_mode", "advantage")

@@ -191,11 +191,18 @@ def test_throughput_base_sweep_measures_o2v_with_each_update_carry(monkeypatch, 
 
     calls = []
     monkeypatch.setattr(throughput, "measure_ours", lambda algo, env, n, k, seeds, sizes, **kw: calls.append(
-        (algo, kw.get("update_carry", "flat"))) or {"name": algo})
+        (algo, kw.get("update_carry", "flat"), kw.get("update_unroll", 1))) or {"name": algo})
     monkeypatch.setattr(throughput, "measure_env", lambda *a, **kw: {"name": "env"})
     monkeypatch.setattr(throughput, "write", lambda rows, out_dir: tmp_path / "t.json")
     assert throughput.main(["--algos", "o2v", "o2vtree", "--no-brax", "--out-dir", str(tmp_path)]) == 0
-    assert calls == [("o2v", "flat"), ("o2v", "tree")]
+    assert calls == [("o2v", "flat", 1), ("o2v", "tree", 1)]
+    # o2vunroll: one O2V row per --update-unroll, each under its own name, so --missing tells them apart
+    calls.clear()
+    args = ["--algos", "o2v", "o2vunroll", "--update-unroll", "2", "8", "--no-brax", "--out-dir", str(tmp_path)]
+    assert throughput.main(args) == 0
+    assert calls == [("o2v", "flat", 1), ("o2v", "flat", 2), ("o2v", "flat", 8)]
+    assert [throughput.ours_row_name("o2v", update_unroll=n) for n in (1, 2)] == ["ours_o2v", "ours_o2v_unroll2"]
+    assert throughput.main(args[:4] + ["0", "--out-dir", str(tmp_path)]) == 2
 
 
 def test_throughput_missing_measures_only_what_the_record_lacks_in_the_sweeps_order(monkeypatch, tmp_path, capsys):

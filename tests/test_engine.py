@@ -285,6 +285,32 @@ def test_tree_and_flat_update_carries_give_the_same_update():
     assert moved["params"]["decoder_0"]["kernel"] > 1e-3  # the update did something to compare
 
 
+@pytest.mark.parametrize("unroll", [2, 3])  # 3 does not divide the 4 minibatches: scan's remainder path
+def test_unrolled_update_loop_takes_the_same_steps(unroll):
+    """update_unroll only changes how many minibatch steps one loop body holds: the same steps in
+    the same order, so the same parameters, optimiser state and diagnostics as the rolled loop."""
+    hp = TINY.hparams.as_arrays()
+    results = []
+    for n in (1, unroll):
+        trainer = make_train(replace(TINY, update_unroll=n))
+        state, batch = _state_and_batch(trainer, hp)
+        update = jax.jit(lambda s, b: trainer.update(s.params, s.opt_state, b, hp, jax.random.PRNGKey(3)))
+        results.append(update(state, batch))
+    (p_rolled, opt_rolled, m_rolled), (p_unrolled, opt_unrolled, m_unrolled) = results
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), p_rolled, p_unrolled)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-8), opt_rolled, opt_unrolled)
+    np.testing.assert_allclose(m_rolled["loss"], m_unrolled["loss"], rtol=1e-5)
+    moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), p_unrolled, state.params)
+    assert moved["params"]["decoder_0"]["kernel"] > 1e-3  # the update did something to compare
+
+
+def test_update_unroll_below_one_is_rejected_before_any_compile():
+    from o2v_jax.config import ConfigError, validate
+
+    with pytest.raises(ConfigError, match="update_unroll must be >= 1 \\(1: no unrolling\\), got 0"):
+        validate(replace(TINY, update_unroll=0))
+
+
 def test_normalizer_first_updates_with_statistics_that_include_the_rollout():
     """normalizer_first (Brax PPO): the update's inputs are normalised with the statistics
     after this rollout was added; the default normalises with those the rollout acted with.

@@ -1268,7 +1268,12 @@ def test_gpu_steps_throughput_fill_goes_on_from_the_cards_own_record(tmp_path):
     assert (out / record.name).read_text() == record.read_text()  # what --missing reads, so the sweep skips its rows
     (tmp_path / "x").mkdir()
     bad, _, _ = run_gpu_steps(tmp_path / "x", "NVIDIA H200", "tp", "everything")
-    assert bad.returncode == 2 and "tp base|fill" in bad.stdout
+    assert bad.returncode == 2 and "tp base|fill|unroll" in bad.stdout
+    (tmp_path / "u").mkdir()
+    unroll, out_u, _ = run_gpu_steps(tmp_path / "u", "NVIDIA H100 80GB HBM3", "tp", "unroll")
+    assert unroll.returncode == 0, unroll.stderr
+    assert (f"benchmarks.throughput --algos o2v o2vunroll --update-unroll 2 4 8 --no-brax --out-dir {out_u}/unroll"
+            in unroll.stdout)
 
 
 def test_gpu_steps_seed_a_record_only_from_one_of_the_same_card(tmp_path):
