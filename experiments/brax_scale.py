@@ -15,8 +15,10 @@ experiments/results/brax_scale.json is rewritten after every run, and runs alrea
 same steps are skipped, so a call cut off by its time limit loses only the run it was in. Each eval
 point is printed as it comes. `--budget-s S` starts no run that, at the longest wall time of a
 recorded run of its env, would end past S seconds from the start, so a 10-minute call does not
-spend its tail on a run it cannot finish. The record is one device's (the first that runs into it);
-a call on another device is refused before it trains unless `--out` names another file.
+spend its tail on a run it cannot finish. Each env's runs are one device's (the first that runs
+that env), so every ratio of an env is a same-device ratio, while the envs of one record may have
+run on different cards (`devices`); a call that would add another device's runs to an env is
+refused before it trains unless `--out` names another file.
 
 Default budgets fit one run per 10-minute GPU call (raw MJX stepping per batched step on an H100:
 ant 3.0 ms at 4096 envs, halfcheetah ~25 ms): ant 60M, humanoid 50M, halfcheetah 20M (Brax's
@@ -90,27 +92,44 @@ def summarize(results: dict) -> dict:
     return out
 
 
-def load(path: Path, device: str, steps: dict) -> dict:
-    """The record to continue: the earlier one at `path`, each env's runs kept only at the same
-    steps. A record holds one device's runs, so that every ratio in it is a same-device ratio:
-    ValueError (before anything trains) where `path` holds another device's or cannot be read,
-    rather than writing over it."""
-    record = {"device": device, "steps": {}, "versions": {}, "results": {}}
-    if path.exists():
-        try:
-            old = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{path} is not a results file ({err}); move it away or pass another --out") from None
-        if not isinstance(old, dict):
-            raise ValueError(f"{path} is not a results file (no record in it); move it away or pass another --out")
-        if old.get("device") not in (None, device):
-            raise ValueError(f"{path} holds runs on {old['device']}, not this {device}; pass --out FILE to start "
-                             "this device's record")
-        if old:
-            for env, runs in old.get("results", {}).items():
-                if old["steps"].get(env) == steps.get(env):
-                    record["results"][env] = runs
-                    record["steps"][env] = old["steps"][env]
+def env_devices(record: dict) -> dict:
+    """{env: the device its runs ran on}; a record from before session 60 names one `device` for all."""
+    if "devices" in record:
+        return dict(record["devices"])
+    return {env: record["device"] for env in record.get("results", {}) if "device" in record}
+
+
+def env_provenance(record: dict) -> dict:
+    """{env: {"versions", "host"}} of the call that ran the env's runs (before session 60: the record's)."""
+    if "provenance" in record:
+        return dict(record["provenance"])
+    return {env: {k: record[k] for k in ("versions", "host") if k in record} for env in record.get("results", {})}
+
+
+def load(path: Path, device: str, steps: dict, envs=ENVS) -> dict:
+    """The record to continue: the earlier one at `path`. An env's runs are one device's, so that
+    every ratio of an env is a same-device ratio: ValueError (before anything trains) where one of
+    `envs` (this call's) has runs on another device, or `path` cannot be read, rather than writing
+    over them. This call's envs keep their runs only at the same steps; the other envs keep theirs."""
+    record = {"devices": {}, "provenance": {}, "steps": {}, "results": {}}
+    if not path.exists():
+        return record
+    try:
+        old = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not a results file ({err}); move it away or pass another --out") from None
+    if not isinstance(old, dict):
+        raise ValueError(f"{path} is not a results file (no record in it); move it away or pass another --out")
+    devices, provenance = env_devices(old), env_provenance(old)
+    for env, runs in old.get("results", {}).items():
+        if env in envs and devices.get(env) not in (None, device):
+            raise ValueError(f"{path} holds {env} runs on {devices[env]}, not this {device}; run another env here "
+                             "or pass --out FILE to start this device's record")
+        if env not in envs or old["steps"].get(env) == steps.get(env):
+            record["results"][env], record["steps"][env] = runs, old["steps"][env]
+            for key, table in (("devices", devices), ("provenance", provenance)):
+                if env in table:
+                    record[key][env] = table[env]
     return record
 
 
@@ -150,9 +169,9 @@ def plot_curves(record: dict, path: Path) -> bool:
             if seeds:
                 steps, means = curve_means(seeds)
                 ax.plot(np.array(steps) / 1e6, means, marker=".", label=f"{labels[algo]} ({len(seeds)})")
-        ax.set(title=env, xlabel="env steps (M)", ylabel="eval return")
+        ax.set(title=f"{env} ({env_devices(record).get(env, '?')})", xlabel="env steps (M)", ylabel="eval return")
         ax.legend(fontsize=8)
-    fig.suptitle(f"Brax scale, {record.get('device', '?')}: mean over seeds (n)")
+    fig.suptitle("Brax scale: mean over seeds (n)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
@@ -161,15 +180,17 @@ def plot_curves(record: dict, path: Path) -> bool:
 
 
 def report(record: dict, readme: Path, plots_dir: Path | None = None) -> None:
-    lines = [f"Device: {record['device']}. Final = stochastic eval return (128 episodes) at the end, "
-             "mean ± s.e. over seeds (n); SPS = steady training env steps per second.", "",
-             "| env | steps | o2v | ppo (ours) | Brax PPO | o2v SPS | ppo SPS | Brax SPS |", "|---|---|---|---|---|---|---|---|"]
+    devices = env_devices(record)
+    lines = ["Final = stochastic eval return (128 episodes) at the end, mean ± s.e. over seeds (n); SPS = steady "
+             "training env steps per second. Each env's runs ran on one device (the device column).", "",
+             "| env | device | steps | o2v | ppo (ours) | Brax PPO | o2v SPS | ppo SPS | Brax SPS |",
+             "|---|---|---|---|---|---|---|---|---|"]
     score = lambda s: "" if s is None else (f"{s['mean']:.0f}" + (f" ± {s['se']:.0f}" if s["se"] is not None else "")
                                             + f" ({s['n']})")
     speed = lambda s: "" if s is None else f"{s['sps_steady']:,.0f}"
     for env, algos in record.get("summary", {}).items():
         row = [algos.get(a) for a in ("o2v", "ppo", "brax")]
-        lines.append(f"| {env} | {record['steps'][env]:,} | " + " | ".join(map(score, row)) + " | "
+        lines.append(f"| {env} | {devices.get(env, '?')} | {record['steps'][env]:,} | " + " | ".join(map(score, row)) + " | "
                      + " | ".join(map(speed, row)) + " |")
     # Each trainer rounds the budget up to whole iterations of its own size, so say where each stopped.
     ends = [f"{env} {algo} {seeds[min(seeds)]['curve'][-1]['step'] / 1e6:.1f}M"
@@ -231,11 +252,12 @@ def main(argv=None) -> int:
     from o2v_jax.provenance import host, versions
 
     try:
-        record = load(out, jax.devices()[0].device_kind, steps)
+        device = jax.devices()[0].device_kind
+        record = load(out, device, steps, args.envs)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    record["versions"], record["host"] = versions(), host()
+    provenance = {"versions": versions(), "host": host()}
     # one flat queue of the runs the record lacks, so that the budget's stop and the end share one exit
     todo = [(seed, env, algo) for seed in range(args.seeds) for env in args.envs for algo in args.algos
             if f"seed_{seed}" not in record["results"].get(env, {}).get(algo, {})]
@@ -245,7 +267,7 @@ def main(argv=None) -> int:
             print(f"stopping before {env} {algo} seed {seed}: a run of {env} took up to {expected:.0f}s, "
                   f"and {args.budget_s - elapsed:.0f}s of --budget-s are left", flush=True)
             break
-        record["steps"][env] = steps[env]
+        record["steps"][env], record["devices"][env], record["provenance"][env] = steps[env], device, provenance
         r = run_one(env, algo, steps[env], seed)
         record["results"].setdefault(env, {}).setdefault(algo, {})[f"seed_{seed}"] = r
         print(f"{env} {algo} seed {seed}: final eval return {r['curve'][-1]['eval_return']:.1f}, "

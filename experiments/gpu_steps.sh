@@ -1,5 +1,5 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: tp fill (issue 4) on an H100, else bs halfcheetah.
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: bs halfcheetah (issue 6) on any card.
 # Since session 51 the GPU protocol staggers episode starts (presets.paper), so that a GPU row's final return
 # comes from its last 10% as a CPU row's does; every GPU row before it is stale (`--todo` lists them).
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
@@ -18,13 +18,14 @@ else
 fi
 echo "device: $DEV"
 STEP=${1:-auto}
-# auto names the next step for the card it got: on an H100 the sweep points its throughput record lacks
-# (`python -m benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 --seed-envs 256 --plan-for "NVIDIA H100
-# 80GB HBM3"` lists them; the base sweep ran in one process in session 60, issue 3's parity record is complete since
-# session 58, issue 7's transfer rows since session 59), else issue 6's Brax-scale halfcheetah (20M steps at 2,048
-# envs, ~20 ms per physics step: ~205 s of physics per run; its record is an H200's)
+# auto names the next step: issue 6's Brax-scale halfcheetah on either card (20M steps at 2,048 envs, ~20 ms per
+# physics step: ~205 s of physics per run; since session 60 each env's runs name their own card, so an H100 can run
+# it beside the H200's ant). Issue 4's left are explicit steps: `tp unroll` (the update-loop A/B) and `tp fill`
+# (the sweep points a card's record lacks; `python -m benchmarks.throughput --sweep options seeds envs --seeds 1 4
+# 16 --seed-envs 256 --plan-for CARD` lists them). Issue 3's parity record is complete since session 58, issue 7's
+# transfer rows since session 59, the H100's throughput base sweep since session 60.
 if [ "$STEP" = auto ]; then
-  case "$DEV" in *H100*) set -- tp fill ;; *) set -- bs halfcheetah ;; esac
+  set -- bs halfcheetah
   STEP=$1; echo "auto: $* ${ALGOS:-}"
 fi
 # keep_metrics DIR PREFIX ALGO...: each run's metrics.jsonl (losses, entropies, option usage per log point) comes
@@ -55,15 +56,15 @@ case "$STEP:$DEV" in
   # row it replaced to `halfcheetah/ALGO device=cpu`. $OUT starts empty, so a step reruns its rows from scratch
   hc:*) m1m hc halfcheetah ${2:-ppo} ;;
   hsu:*) m1m hsu humanoidstandup ${2:-ppoc} ;;
-  # issue 6's Brax-scale rows (ant: session 54, H200, 487 s for all three). A record is one device's,
-  # so it is seeded from the committed one only where that ran on this GPU (its runs at the same steps are skipped);
-  # otherwise $OUT's is a new device's record. Copy $OUT's file back. O2V and Brax's PPO first, so that a run cut
+  # issue 6's Brax-scale rows (ant: session 54, H200, 487 s for all three). An env's runs are one device's, and
+  # the record names each env's (`devices`; since session 60 the envs may differ), so $OUT starts from the committed
+  # record on any card: its runs at the same steps are skipped, and an env with another card's runs is refused
+  # before anything trains. Copy $OUT's file back. O2V and Brax's PPO first, so that a run cut
   # by the time limit loses our ppo (which the parity benchmark measures against Brax's already), not the comparison.
   # A halfcheetah run is ~400 s (session 56: o2v at ten evals did not finish in 540 s on an H200), one per call:
   # --budget-s starts no run that its env's longest recorded one says would end past the time limit
   bs:*)
-    R=experiments/results/brax_scale.json
-    [ -f $R ] && python -c "import json,sys; sys.exit(json.load(open('$R')).get('device') != '$DEV')" && cp $R $OUT/
+    cp experiments/results/brax_scale.json $OUT/
     timeout ${T:-560} python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v brax ppo} \
       --budget-s $(( ${T:-560} - 20 )) --out $OUT/brax_scale.json ;;
   # `python -m experiments.transfer --todo --device gpu` lists the rows left (none since session 59: all six pairs x

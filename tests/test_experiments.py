@@ -1,6 +1,7 @@
 """The reproduction script's statistics, against hand-computed values."""
 
 import json
+from pathlib import Path
 from dataclasses import replace
 
 import numpy as np
@@ -117,12 +118,26 @@ def test_brax_scale_summary_and_continuation(tmp_path):
     assert s["o2v"] == {"mean": 2000.0, "se": pytest.approx(1000.0 / 3 ** 0.5), "n": 3, "sps_steady": 6.0}
     assert s["brax"]["se"] is None and s["brax"]["n"] == 1
     out = tmp_path / "scale.json"
-    brax_scale.save({"device": "H100", "steps": {"ant": 60}, "versions": {}, "results": results}, out)
-    assert brax_scale.load(out, "H100", {"ant": 60})["results"] == results  # same device and steps: continue
-    assert brax_scale.load(out, "H100", {"ant": 30})["results"] == {}  # another budget: run again
-    # another device's record is refused, not written over, before anything trains (a CPU here)
-    with pytest.raises(ValueError, match="holds runs on H100"):
-        brax_scale.load(out, "H200", {"ant": 60})
+    # a record from before session 60 names one device for all its envs; it is read as that device's per env
+    brax_scale.save({"device": "H100", "steps": {"ant": 60}, "versions": {"jax": "1"}, "results": results}, out)
+    steps = {"ant": 60, "halfcheetah": 20, "humanoid": 50}
+    again = brax_scale.load(out, "H100", steps)
+    assert again["results"] == results and again["devices"] == {"ant": "H100"}  # same device and steps: continue
+    assert again["provenance"] == {"ant": {"versions": {"jax": "1"}}}
+    assert brax_scale.load(out, "H100", dict(steps, ant=30))["results"] == {}  # another budget: run again
+    # another device's runs of an env are refused, not written over, before anything trains (a CPU here)
+    with pytest.raises(ValueError, match="holds ant runs on H100, not this H200"):
+        brax_scale.load(out, "H200", steps)
+    # but that device may run the other envs into the same record, which keeps ant's runs, steps and device
+    other = brax_scale.load(out, "H200", dict(steps, ant=30), envs=("halfcheetah",))
+    assert other["results"] == results and other["steps"] == {"ant": 60} and other["devices"] == {"ant": "H100"}
+    other["results"]["halfcheetah"] = {"o2v": {"seed_0": _run(500.0, 3.0)}}
+    other["devices"]["halfcheetah"], other["steps"]["halfcheetah"] = "H200", 20
+    brax_scale.save(other, out)
+    both = brax_scale.load(out, "H200", steps, envs=("halfcheetah",))
+    assert both["devices"] == {"ant": "H100", "halfcheetah": "H200"} and set(both["results"]) == {"ant", "halfcheetah"}
+    with pytest.raises(ValueError, match="holds ant runs on H100"):
+        brax_scale.load(out, "H200", steps, envs=("halfcheetah", "ant"))
     before = out.read_text()
     argv = ["--envs", "ant", "--algos", "ppo", "--out", str(out)]
     assert brax_scale.main(argv) == 2 and out.read_text() == before
@@ -184,7 +199,7 @@ def test_brax_scale_report_table(tmp_path):
     brax_scale.save(record, tmp_path / "r.json")
     brax_scale.report(record, readme)
     text = readme.read_text()
-    assert "| ant | 60 | 2000 ± 1000 (2) |  | 4000 (1) | 6 |  | 900,000 |" in text
+    assert "| ant | H100 | 60 | 2000 ± 1000 (2) |  | 4000 (1) | 6 |  | 900,000 |" in text
     assert text.startswith("head\n") and text.endswith("tail\n") and "old" not in text
     assert "brax_scale_curves.png" not in text  # no plots_dir, no plot
     assert "Last eval (seed 0's step; the budget rounded up to whole iterations): ant o2v 0.0M, ant brax 0.0M." in text
@@ -1190,13 +1205,12 @@ def run_gpu_steps(tmp_path, device: str, *step: str):
     return done, out, repo
 
 
-def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path, capsys):
+def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
     from benchmarks.brax_parity import has_diagnostics
 
     h100, out, repo = run_gpu_steps(tmp_path, "NVIDIA H100 80GB HBM3", "auto")
     assert h100.returncode == 0, h100.stderr
-    assert ("benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 --seed-envs 256 --no-brax --missing "
-            f"--out-dir {out}") in h100.stdout
+    assert "experiments.brax_scale --envs halfcheetah --algos o2v brax ppo" in h100.stdout
     assert "experiments.transfer" not in h100.stdout and "brax_parity" not in h100.stdout
     # the parity step is done: the H100 record has three seeds a side, Brax's with diagnostics, and a summary
     # (session 58); while it lacked ours, auto on an H100 ran them (session 55 found it running seeds all skipped)
@@ -1210,21 +1224,14 @@ def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path, capsys):
         for algo in ("o2v", "ppo", "dac"):
             row = transfer["summary"][pair][f"{algo}@gpu"]
             assert row["n"] == 10 and row["task1_early_step"] is None and row["task2_early_step"] is None, (pair, algo)
-    # the base sweep ran in one process (session 60: every base row dated, one day); what is left are sweep points,
-    # and once the H100 record lacks none, auto must point at the next step
+    # so is the H100's throughput base sweep: every base row dated, one day, one process (session 60)
     throughput = json.loads((repo / "benchmarks/results/throughput-nvidia-h100-80gb-hbm3.json").read_text())
     base = {r["name"]: r.get("date") for r in throughput if (r["num_envs"], r["num_seeds"]) == (4096, 1)
             and r["num_options"] in (0, 4) and r["name"] in ("mjx_random", "brax_ppo", "ours_ppo", "ours_o2v", "ours_dac")}
     assert len(base) == 5 and None not in base.values() and len(set(base.values())) == 1, base
-    from benchmarks.throughput import main as throughput_main
-
-    capsys.readouterr()
-    assert throughput_main(["--sweep", "options", "seeds", "envs", "--seeds", "1", "4", "16", "--seed-envs", "256",
-                            "--out-dir", str(repo / "benchmarks/results"), "--plan-for", "NVIDIA H100 80GB HBM3"]) == 0
-    lacking = capsys.readouterr().out.splitlines()[:-1]
-    assert lacking, "the H100 record has every sweep point: move auto on"
-    # the step seeds $OUT with this card's record, so the sweep's rows join its other rows
-    assert json.loads((out / "throughput-nvidia-h100-80gb-hbm3.json").read_text()) == throughput
+    # and halfcheetah is the Brax-scale env to run next: once it has its three agents, move auto on (humanoid)
+    scale = json.loads((repo / "experiments/results/brax_scale.json").read_text())
+    assert "halfcheetah" not in scale["results"], "halfcheetah's Brax-scale runs are in: move auto on"
 
     h200, _, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "auto")
     assert h200.returncode == 0, h200.stderr
@@ -1260,12 +1267,27 @@ def test_gpu_steps_bring_back_only_their_own_runs_metrics(tmp_path, monkeypatch)
     assert sorted(p.name for p in out.iterdir()) == ["halfcheetah-ppo.metrics.jsonl"]
 
 
-def test_gpu_steps_throughput_fill_goes_on_from_the_cards_own_record(tmp_path):
+def test_gpu_steps_throughput_fill_goes_on_from_the_cards_own_record(tmp_path, capsys):
     fill, out, repo = run_gpu_steps(tmp_path, "NVIDIA H200", "tp", "fill")
     assert fill.returncode == 0, fill.stderr
     assert "benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 --seed-envs 256 --no-brax --missing" in fill.stdout
     record = repo / "benchmarks/results/throughput-nvidia-h200.json"
     assert (out / record.name).read_text() == record.read_text()  # what --missing reads, so the sweep skips its rows
+    # --plan-for lists, for either card's committed record, the fill's rows that the record lacks (session 60: the
+    # H100's 8, the H200's 11), so the next call's work can be read here without a GPU
+    from benchmarks.throughput import main as throughput_main
+
+    for card, name in (("NVIDIA H100 80GB HBM3", "throughput-nvidia-h100-80gb-hbm3.json"),
+                       ("NVIDIA H200", "throughput-nvidia-h200.json")):
+        capsys.readouterr()
+        assert throughput_main(["--sweep", "options", "seeds", "envs", "--seeds", "1", "4", "16", "--seed-envs", "256",
+                                "--out-dir", str(repo / "benchmarks/results"), "--plan-for", card]) == 0
+        *listed, total = capsys.readouterr().out.splitlines()
+        assert total == f"{len(listed)} rows lacking in {repo / 'benchmarks/results' / name}"
+        recorded = {f"{r['name']} env={r['env']} envs={r['num_envs']} K={r['num_options']} seeds={r['num_seeds']}"
+                    for r in json.loads((repo / "benchmarks/results" / name).read_text())}
+        assert listed and not recorded & set(listed), card
+        assert "ours_o2v env=ant envs=4096 K=4 seeds=1" in recorded  # a fill row the record has is not listed
     (tmp_path / "x").mkdir()
     bad, _, _ = run_gpu_steps(tmp_path / "x", "NVIDIA H200", "tp", "everything")
     assert bad.returncode == 2 and "tp base|fill|unroll" in bad.stdout
@@ -1276,16 +1298,18 @@ def test_gpu_steps_throughput_fill_goes_on_from_the_cards_own_record(tmp_path):
             in unroll.stdout)
 
 
-def test_gpu_steps_seed_a_record_only_from_one_of_the_same_card(tmp_path):
-    same, out_same, repo = run_gpu_steps(tmp_path, "NVIDIA H200", "bs", "humanoid")
-    record = json.loads((repo / "experiments/results/brax_scale.json").read_text())
-    assert record["device"] == "NVIDIA H200"  # else pick that card's name above
-    other, out_other, _ = run_gpu_steps(tmp_path, "NVIDIA A100-SXM4-80GB", "bs", "humanoid")
-    for done in (same, other):
+def test_gpu_steps_seed_the_brax_scale_record_on_any_card(tmp_path):
+    # each env's runs name their card (session 60), so another card continues the record with another env, and
+    # brax_scale itself refuses an env that has another card's runs (test_brax_scale_summary_and_continuation)
+    record = json.loads((Path(__file__).parents[1] / "experiments/results/brax_scale.json").read_text())
+    assert record["devices"] == {"ant": "NVIDIA H200"}  # halfcheetah and humanoid are still to run
+    for card in ("NVIDIA H200", "NVIDIA H100 80GB HBM3"):
+        where = tmp_path / card.split()[1]
+        where.mkdir()
+        done, out, _ = run_gpu_steps(where, card, "bs", "humanoid")
         assert done.returncode == 0, done.stderr
         assert "experiments.brax_scale --envs humanoid" in done.stdout
-    assert json.loads((out_same / "brax_scale.json").read_text()) == record
-    assert not (out_other / "brax_scale.json").exists()
+        assert json.loads((out / "brax_scale.json").read_text()) == record
 
     refused, _, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "pbrax")
     assert refused.returncode == 2 and "parity record of an H100" in refused.stdout
