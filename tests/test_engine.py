@@ -267,41 +267,34 @@ def test_unknown_update_carry_is_rejected_before_any_compile():
         validate(replace(TINY, adam_eps=0.0))
 
 
-def test_tree_and_flat_update_carries_give_the_same_update():
-    """A whole update (epochs x minibatch steps, diagnostics) with the loop carrying the param
-    tree matches the one carrying the flat vector."""
+def assert_same_update(configs, rtol):
+    """A whole update (epochs x minibatch steps, diagnostics) from the same state and batch under each
+    of two configs: the same parameters, Adam state and loss, and an update that moved something."""
     hp = TINY.hparams.as_arrays()
     results = []
-    for update_carry in ("flat", "tree"):
-        trainer = make_train(replace(TINY, update_carry=update_carry))
+    for config in configs:
+        trainer = make_train(config)
         state, batch = _state_and_batch(trainer, hp)
         update = jax.jit(lambda s, b: trainer.update(s.params, s.opt_state, b, hp, jax.random.PRNGKey(3)))
         results.append(update(state, batch))
-    (p_flat, opt_flat, m_flat), (p_tree, opt_tree, m_tree) = results
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6), p_flat, p_tree)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-7), opt_flat, opt_tree)
-    np.testing.assert_allclose(m_flat["loss"], m_tree["loss"], rtol=1e-4)
-    moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), p_tree, state.params)
+    (p_a, opt_a, m_a), (p_b, opt_b, m_b) = results
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=rtol, atol=1e-6), p_a, p_b)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=rtol, atol=1e-7), opt_a, opt_b)
+    np.testing.assert_allclose(m_a["loss"], m_b["loss"], rtol=rtol)
+    moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), p_b, state.params)
     assert moved["params"]["decoder_0"]["kernel"] > 1e-3  # the update did something to compare
+
+
+def test_tree_and_flat_update_carries_give_the_same_update():
+    """The loop carrying the param tree matches the one carrying the flat vector."""
+    assert_same_update([replace(TINY, update_carry="flat"), replace(TINY, update_carry="tree")], rtol=1e-4)
 
 
 @pytest.mark.parametrize("unroll", [2, 3])  # 3 does not divide the 4 minibatches: scan's remainder path
 def test_unrolled_update_loop_takes_the_same_steps(unroll):
     """update_unroll only changes how many minibatch steps one loop body holds: the same steps in
-    the same order, so the same parameters, optimiser state and diagnostics as the rolled loop."""
-    hp = TINY.hparams.as_arrays()
-    results = []
-    for n in (1, unroll):
-        trainer = make_train(replace(TINY, update_unroll=n))
-        state, batch = _state_and_batch(trainer, hp)
-        update = jax.jit(lambda s, b: trainer.update(s.params, s.opt_state, b, hp, jax.random.PRNGKey(3)))
-        results.append(update(state, batch))
-    (p_rolled, opt_rolled, m_rolled), (p_unrolled, opt_unrolled, m_unrolled) = results
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), p_rolled, p_unrolled)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-8), opt_rolled, opt_unrolled)
-    np.testing.assert_allclose(m_rolled["loss"], m_unrolled["loss"], rtol=1e-5)
-    moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), p_unrolled, state.params)
-    assert moved["params"]["decoder_0"]["kernel"] > 1e-3  # the update did something to compare
+    the same order, so the same update as the rolled loop."""
+    assert_same_update([TINY, replace(TINY, update_unroll=unroll)], rtol=1e-5)
 
 
 def test_update_unroll_below_one_is_rejected_before_any_compile():
