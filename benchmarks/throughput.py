@@ -216,15 +216,13 @@ def run_sweeps(args, sizes, out_dir: Path, plan_for: str | None = None) -> list:
     With `plan_for` (a device name) nothing is measured: the keys of the rows that device's record lacks come back,
     in the order a `--missing` run would measure them."""
     env, base = args.env, sizes["base_envs"]
-    rows = []
+    rows, lacking = [], []
     have = recorded_keys(out_dir, plan_for or device_info()[0]) if args.missing or plan_for else set()
 
     def wanted(name, num_envs, num_options=0, num_seeds=1) -> bool:
         if (name, env, num_envs, num_options, num_seeds) not in have:
-            if plan_for:
-                rows.append((name, env, num_envs, num_options, num_seeds))
-                return False
-            return True
+            lacking.append((name, env, num_envs, num_options, num_seeds))
+            return not plan_for
         if not plan_for:
             print(f"skip {name} envs={num_envs} K={num_options} seeds={num_seeds}: in the record (--missing)",
                   flush=True)
@@ -281,7 +279,7 @@ def run_sweeps(args, sizes, out_dir: Path, plan_for: str | None = None) -> list:
             # for 16 seeds is about small per-seed batches (the paper protocol runs 256).
             for n_seeds in sizes["seeds"]:
                 ours("o2v", sizes.get("seed_envs", base), 4, n_seeds)
-    return rows
+    return lacking if plan_for else rows
 
 
 def recorded_keys(out_dir: Path, device: str) -> set[tuple]:

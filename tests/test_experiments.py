@@ -1,7 +1,6 @@
 """The reproduction script's statistics, against hand-computed values."""
 
 import json
-from pathlib import Path
 from dataclasses import replace
 
 import numpy as np
@@ -1301,14 +1300,14 @@ def test_gpu_steps_throughput_fill_goes_on_from_the_cards_own_record(tmp_path, c
 def test_gpu_steps_seed_the_brax_scale_record_on_any_card(tmp_path):
     # each env's runs name their card (session 60), so another card continues the record with another env, and
     # brax_scale itself refuses an env that has another card's runs (test_brax_scale_summary_and_continuation)
-    record = json.loads((Path(__file__).parents[1] / "experiments/results/brax_scale.json").read_text())
-    assert record["devices"] == {"ant": "NVIDIA H200"}  # halfcheetah and humanoid are still to run
     for card in ("NVIDIA H200", "NVIDIA H100 80GB HBM3"):
         where = tmp_path / card.split()[1]
         where.mkdir()
-        done, out, _ = run_gpu_steps(where, card, "bs", "humanoid")
+        done, out, repo = run_gpu_steps(where, card, "bs", "humanoid")
         assert done.returncode == 0, done.stderr
         assert "experiments.brax_scale --envs humanoid" in done.stdout
+        record = json.loads((repo / "experiments/results/brax_scale.json").read_text())
+        assert record["devices"] == {"ant": "NVIDIA H200"}  # halfcheetah and humanoid are still to run
         assert json.loads((out / "brax_scale.json").read_text()) == record
 
     refused, _, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "pbrax")
