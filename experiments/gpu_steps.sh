@@ -1,5 +1,6 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: bs halfcheetah (issue 6) on any card.
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 6's Brax-scale runs: bs halfcheetah on an
+# H100 (its card since session 61), bs humanoid on any other.
 # Since session 51 the GPU protocol staggers episode starts (presets.paper), so that a GPU row's final return
 # comes from its last 10% as a CPU row's does; every GPU row before it is stale (`--todo` lists them).
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
@@ -18,14 +19,14 @@ else
 fi
 echo "device: $DEV"
 STEP=${1:-auto}
-# auto names the next step: issue 6's Brax-scale halfcheetah on either card (20M steps at 2,048 envs, ~20 ms per
-# physics step: ~205 s of physics per run; since session 60 each env's runs name their own card, so an H100 can run
-# it beside the H200's ant). Issue 4's left are explicit steps: `tp unroll` (the update-loop A/B) and `tp fill`
+# auto names the next step: issue 6's Brax-scale runs. Halfcheetah's are an H100's (session 61: o2v 527 s and Brax's
+# PPO 514 s, one per call; our ppo is left), and an env's runs stay on one card, so an H100 runs halfcheetah and any
+# other card humanoid (50M steps at 2,048 envs; no run yet, so the first call learns its length). Issue 4's left are explicit steps: `tp unroll` (the update-loop A/B) and `tp fill`
 # (the sweep points a card's record lacks; `python -m benchmarks.throughput --sweep options seeds envs --seeds 1 4
 # 16 --seed-envs 256 --plan-for CARD` lists them). Issue 3's parity record is complete since session 58, issue 7's
 # transfer rows since session 59, the H100's throughput base sweep since session 60.
 if [ "$STEP" = auto ]; then
-  set -- bs halfcheetah
+  case "$DEV" in *H100*) set -- bs halfcheetah ;; *) set -- bs humanoid ;; esac
   STEP=$1; echo "auto: $* ${ALGOS:-}"
 fi
 # keep_metrics DIR PREFIX ALGO...: each run's metrics.jsonl (losses, entropies, option usage per log point) comes
@@ -77,9 +78,10 @@ case "$STEP:$DEV" in
   # issue 4, seeded from this card's committed record, whose other rows it keeps, and written row by row, so a cut
   # call keeps what it measured. tp base: raw MJX, Brax's PPO and our ppo / o2v / dac at ant's 4,096 envs in one
   # process, so that every ratio is of one run (H100: session 60, 481 s). tp fill: the points of the K, seeds (256
-  # envs each) and num_envs sweeps that the record lacks (session 60: the H200's lacks 11, the H100's 8 after six in
-  # 470 s; `--plan-for CARD` lists them), in that order; a cut call's rerun goes on where it stopped once $OUT's
-  # file is copied to benchmarks/results (a later call's $OUT starts from the committed record)
+  # envs each) and num_envs sweeps that the record lacks (the H200's lacks 11; the H100's 4 after session 60's six in
+  # 470 s and session 61's four in 274 s; `--plan-for CARD` lists them), in that order; a cut call's rerun goes on
+  # where it stopped once $OUT's file is copied to benchmarks/results (a later call's $OUT starts from the committed
+  # record)
   tp:*)
     F=$(python -c "from benchmarks.results_file import device_path; print(device_path('benchmarks/results', 'throughput', '$DEV'))")
     [ -f "$F" ] && cp "$F" $OUT/
@@ -89,8 +91,10 @@ case "$STEP:$DEV" in
               --no-brax --missing --out-dir $OUT ;;
       # O2V with its update loop unrolled (TrainConfig.update_unroll) beside the rolled loop, in one process and
       # into a side record ($OUT/unroll), so the card's record keeps its base sweep's same-process rows
-      unroll) timeout ${T:-560} python -m benchmarks.throughput --algos o2v o2vunroll --update-unroll ${UNROLL:-2 4 8} \
-                --no-brax --out-dir $OUT/unroll ;;
+      # (session 61, H100: N = 2 / 4 / 8 ran 2.2 / 2.6 / 2.7% faster than rolled). Brax's PPO runs in it too, so the
+      # next call gives the unrolled O2V's ratio to Brax within one process, the target's measure
+      unroll) timeout ${T:-560} python -m benchmarks.throughput --algos o2v o2vunroll --update-unroll ${UNROLL:-2 8} \
+                --out-dir $OUT/unroll ;;
       *) echo "tp base|fill|unroll, not $2"; exit 2 ;;
     esac ;;
   flags:*)

@@ -1228,15 +1228,19 @@ def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
     base = {r["name"]: r.get("date") for r in throughput if (r["num_envs"], r["num_seeds"]) == (4096, 1)
             and r["num_options"] in (0, 4) and r["name"] in ("mjx_random", "brax_ppo", "ours_ppo", "ours_o2v", "ours_dac")}
     assert len(base) == 5 and None not in base.values() and len(set(base.values())) == 1, base
-    # and halfcheetah is the Brax-scale env to run next: once it has its three agents, move auto on (humanoid)
+    # and halfcheetah's Brax-scale runs are an H100's and lack an agent (session 61: o2v and Brax's PPO): once it has
+    # its three, move the H100's auto on
     scale = json.loads((repo / "experiments/results/brax_scale.json").read_text())
-    assert "halfcheetah" not in scale["results"], "halfcheetah's Brax-scale runs are in: move auto on"
+    assert scale["devices"]["halfcheetah"].startswith("NVIDIA H100")
+    assert set(scale["results"]["halfcheetah"]) < {"o2v", "brax", "ppo"}, "halfcheetah's runs are in: move auto on"
+    # a halfcheetah run is ~520 s: no second one starts inside the call's default 560 s limit (session 56)
+    assert "--budget-s 540" in h100.stdout
 
+    # an env's runs stay on one card, so another card takes the env no card has started: humanoid
     h200, _, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "auto")
     assert h200.returncode == 0, h200.stderr
-    assert "experiments.brax_scale --envs halfcheetah --algos o2v brax ppo" in h200.stdout
-    # a halfcheetah run is ~400 s: no second one starts inside the call's default 560 s limit (session 56)
-    assert "--budget-s 540" in h200.stdout
+    assert "experiments.brax_scale --envs humanoid --algos o2v brax ppo" in h200.stdout
+    assert "humanoid" not in scale["results"] and "humanoid" not in scale["devices"]
     assert "brax_parity" not in h200.stdout
 
 
@@ -1293,7 +1297,8 @@ def test_gpu_steps_throughput_fill_goes_on_from_the_cards_own_record(tmp_path, c
     (tmp_path / "u").mkdir()
     unroll, out_u, _ = run_gpu_steps(tmp_path / "u", "NVIDIA H100 80GB HBM3", "tp", "unroll")
     assert unroll.returncode == 0, unroll.stderr
-    assert (f"benchmarks.throughput --algos o2v o2vunroll --update-unroll 2 4 8 --no-brax --out-dir {out_u}/unroll"
+    # Brax's PPO in the same process since session 61: the unrolled O2V's ratio to it is the target's measure
+    assert (f"benchmarks.throughput --algos o2v o2vunroll --update-unroll 2 8 --out-dir {out_u}/unroll"
             in unroll.stdout)
 
 
@@ -1307,7 +1312,8 @@ def test_gpu_steps_seed_the_brax_scale_record_on_any_card(tmp_path):
         assert done.returncode == 0, done.stderr
         assert "experiments.brax_scale --envs humanoid" in done.stdout
         record = json.loads((repo / "experiments/results/brax_scale.json").read_text())
-        assert record["devices"] == {"ant": "NVIDIA H200"}  # halfcheetah and humanoid are still to run
+        # humanoid is still to run, halfcheetah is an H100's since session 61
+        assert record["devices"] == {"ant": "NVIDIA H200", "halfcheetah": "NVIDIA H100 80GB HBM3"}
         assert json.loads((out / "brax_scale.json").read_text()) == record
 
     refused, _, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "pbrax")
