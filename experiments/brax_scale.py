@@ -163,12 +163,15 @@ def plot_curves(record: dict, path: Path) -> bool:
         return False
     fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 3.4), squeeze=False)
     labels = {"o2v": "O2V", "ppo": "PPO (ours)", "brax": "Brax PPO"}
+    # one colour per agent in every panel, whichever agents an env has run so far
+    colours = {algo: f"C{i}" for i, algo in enumerate(ALGOS)}
     for ax, env in zip(axes[0], envs):
         for algo in ALGOS:
             seeds = record["results"][env].get(algo)
             if seeds:
                 steps, means = curve_means(seeds)
-                ax.plot(np.array(steps) / 1e6, means, marker=".", label=f"{labels[algo]} ({len(seeds)})")
+                ax.plot(np.array(steps) / 1e6, means, marker=".", color=colours[algo],
+                        label=f"{labels[algo]} ({len(seeds)})")
         ax.set(title=f"{env} ({env_devices(record).get(env, '?')})", xlabel="env steps (M)", ylabel="eval return")
         ax.legend(fontsize=8)
     fig.suptitle("Brax scale: mean over seeds (n)")
