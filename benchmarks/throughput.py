@@ -32,7 +32,7 @@ CPU_SIZES = {"base_envs": 128, "envs": (32, 128, 512), "options": (2, 4, 16, 64)
              "chunks": 4, "chunk_iterations": 2, "eval_envs": 4}
 
 
-BASE_ROWS = ("zero", "ppo", "o2v", "dac", "braxnet", "o2vtree", "o2vunroll")
+BASE_ROWS = ("zero", "ppo", "o2v", "dac", "braxnet", "o2vtree", "o2vunroll", "o2vtreeunroll")
 
 
 def device_info():
@@ -265,6 +265,10 @@ def run_sweeps(args, sizes, out_dir: Path, plan_for: str | None = None) -> list:
             if "o2vunroll" in args.algos:
                 for n in args.update_unroll:
                     ours("o2v", base, 4, 1, breakdown=True, update_unroll=n)
+            # both changes to the update loop at once: with o2v, o2vtree and o2vunroll, a 2 x 2 in one process
+            if "o2vtreeunroll" in args.algos:
+                for n in args.update_unroll:
+                    ours("o2v", base, 4, 1, breakdown=True, update_carry="tree", update_unroll=n)
         elif sweep == "envs":
             for n in sizes["envs"]:
                 raw(n)
@@ -354,7 +358,8 @@ def main(argv=None) -> int:
     p.add_argument("--algos", nargs="+", choices=BASE_ROWS, default=list(BASE_ROWS),
                    help="rows of the base sweep besides raw stepping with random actions and Brax PPO "
                         "(zero: raw stepping with zero actions; braxnet: our ppo with --preset brax; "
-                        "o2vtree: o2v with update_carry='tree'; o2vunroll: o2v with each --update-unroll)")
+                        "o2vtree: o2v with update_carry='tree'; o2vunroll: o2v with each --update-unroll; "
+                        "o2vtreeunroll: both)")
     p.add_argument("--update-unroll", type=int, nargs="+", default=[4],
                    help="minibatch steps per update-loop body of the o2vunroll rows (TrainConfig.update_unroll)")
     p.add_argument("--options", type=int, nargs="+", default=None, help="K values of the options sweep")

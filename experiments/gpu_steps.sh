@@ -91,10 +91,12 @@ case "$STEP:$DEV" in
               --no-brax --missing --out-dir $OUT ;;
       # O2V with its update loop unrolled (TrainConfig.update_unroll) beside the rolled loop, in one process and
       # into a side record ($OUT/unroll), so the card's record keeps its base sweep's same-process rows
-      # (session 61, H100: N = 2 / 4 / 8 ran 2.2 / 2.6 / 2.7% faster than rolled). Brax's PPO runs in it too, so the
-      # next call gives the unrolled O2V's ratio to Brax within one process, the target's measure
-      unroll) timeout ${T:-560} python -m benchmarks.throughput --algos o2v o2vunroll --update-unroll ${UNROLL:-2 8} \
-                --out-dir $OUT/unroll ;;
+      # (session 61, H100: N = 2 / 4 / 8 ran 2.2 / 2.6 / 2.7% faster than rolled). Since then Brax's PPO runs in it
+      # too, so that the unrolled O2V's ratio to Brax comes from one process (the target's measure), and the rows
+      # are a 2 x 2 of flat / tree carry by rolled / N = 2 (session 14: the tree carry alone 1.4%); session 61's raw
+      # and four O2V rows took 358 s, so with Brax's ~100 s this is ~470 s
+      unroll) timeout ${T:-560} python -m benchmarks.throughput --algos o2v o2vtree o2vunroll o2vtreeunroll \
+                --update-unroll ${UNROLL:-2} --out-dir $OUT/unroll ;;
       *) echo "tp base|fill|unroll, not $2"; exit 2 ;;
     esac ;;
   flags:*)

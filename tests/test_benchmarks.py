@@ -202,6 +202,12 @@ def test_throughput_base_sweep_measures_o2v_with_each_update_carry(monkeypatch, 
     assert throughput.main(args) == 0
     assert calls == [("o2v", "flat", 1), ("o2v", "flat", 2), ("o2v", "flat", 8)]
     assert [throughput.ours_row_name("o2v", update_unroll=n) for n in (1, 2)] == ["ours_o2v", "ours_o2v_unroll2"]
+    # o2vtreeunroll: both changes at once, so that o2v, o2vtree, o2vunroll and it are a 2 x 2 in one process
+    calls.clear()
+    assert throughput.main(["--algos", "o2v", "o2vtree", "o2vunroll", "o2vtreeunroll", "--update-unroll", "2",
+                            "--no-brax", "--out-dir", str(tmp_path)]) == 0
+    assert calls == [("o2v", "flat", 1), ("o2v", "tree", 1), ("o2v", "flat", 2), ("o2v", "tree", 2)]
+    assert throughput.ours_row_name("o2v", update_carry="tree", update_unroll=2) == "ours_o2v_tree_unroll2"
     assert throughput.main(args[:4] + ["0", "--out-dir", str(tmp_path)]) == 2
 
 

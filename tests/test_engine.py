@@ -290,11 +290,13 @@ def test_tree_and_flat_update_carries_give_the_same_update():
     assert_same_update([replace(TINY, update_carry="flat"), replace(TINY, update_carry="tree")], rtol=1e-4)
 
 
-@pytest.mark.parametrize("unroll", [2, 3])  # 3 does not divide the 4 minibatches: scan's remainder path
-def test_unrolled_update_loop_takes_the_same_steps(unroll):
+# 3 does not divide the 4 minibatches: scan's remainder path; the tree carry unrolled is the GPU A/B's fourth row
+@pytest.mark.parametrize("unroll,carry", [(2, "flat"), (3, "flat"), (2, "tree")])
+def test_unrolled_update_loop_takes_the_same_steps(unroll, carry):
     """update_unroll only changes how many minibatch steps one loop body holds: the same steps in
     the same order, so the same update as the rolled loop."""
-    assert_same_update([TINY, replace(TINY, update_unroll=unroll)], rtol=1e-5)
+    rolled = replace(TINY, update_carry=carry)
+    assert_same_update([rolled, replace(rolled, update_unroll=unroll)], rtol=1e-5)
 
 
 def test_update_unroll_below_one_is_rejected_before_any_compile():

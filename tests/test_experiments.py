@@ -1297,9 +1297,10 @@ def test_gpu_steps_throughput_fill_goes_on_from_the_cards_own_record(tmp_path, c
     (tmp_path / "u").mkdir()
     unroll, out_u, _ = run_gpu_steps(tmp_path / "u", "NVIDIA H100 80GB HBM3", "tp", "unroll")
     assert unroll.returncode == 0, unroll.stderr
-    # Brax's PPO in the same process since session 61: the unrolled O2V's ratio to it is the target's measure
-    assert (f"benchmarks.throughput --algos o2v o2vunroll --update-unroll 2 8 --out-dir {out_u}/unroll"
-            in unroll.stdout)
+    # Brax's PPO in the same process since session 61 (the unrolled O2V's ratio to it is the target's measure), and
+    # the carry by unroll 2 x 2
+    assert (f"benchmarks.throughput --algos o2v o2vtree o2vunroll o2vtreeunroll --update-unroll 2 --out-dir "
+            f"{out_u}/unroll" in unroll.stdout)
 
 
 def test_gpu_steps_seed_the_brax_scale_record_on_any_card(tmp_path):
