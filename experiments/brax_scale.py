@@ -5,15 +5,19 @@ millions of steps, for o2v, our ppo and Brax's own PPO.
     python -m experiments.brax_scale --envs ant --algos o2v brax --seeds 3
     python -m experiments.brax_scale --steps halfcheetah=10000000     # another budget for one env
     python -m experiments.brax_scale --report                         # README table and curves from the JSON
+    python -m experiments.brax_scale --envs halfcheetah --algos ppo_gpu           # a control: PPO at O2V's preset
+    python -m experiments.brax_scale --envs halfcheetah --algos o2v --set discount=0.99   # an ablation
 
 Settings come from one place, `o2v_jax.presets`: our ppo is `--preset brax` (Brax's networks and
 its published per-task PPO settings), Brax's trainer gets the same settings translated by
 `benchmarks.brax_parity.brax_settings_for`, and o2v runs its GPU preset (same sizes, envs and
-hyperparameters, the option agent). Every run is one process-local training of one seed with a
-Brax-style evaluation (128 stochastic episodes) at 10 points after the first (halfcheetah: 4);
-experiments/results/brax_scale.json is rewritten after every run, and runs already there with the
-same steps are skipped, so a call cut off by its time limit loses only the run it was in. Each eval
-point is printed as it comes. `--budget-s S` starts no run that, at the longest wall time of a
+hyperparameters, the option agent). Two kinds of run tell a gap's causes apart and sit beside the
+three agents under their own keys: the control `ppo_gpu` (our ppo at O2V's GPU preset, so only
+the agent differs from o2v's run) and `--set FIELD=VALUE` ablations of our agents. Every run is
+one process-local training of one seed with a Brax-style evaluation (128 stochastic episodes) at
+10 points after the first (halfcheetah: 4); experiments/results/brax_scale.json is rewritten after
+every run, and runs already there with the same steps are skipped, so a call cut off by its time
+limit loses only the run it was in. Each eval point is printed as it comes. `--budget-s S` starts no run that, at the longest wall time of a
 recorded run of its env, would end past S seconds from the start, so a 10-minute call does not
 spend its tail on a run it cannot finish. Each env's runs are one device's (the first that runs
 that env), so every ratio of an env is a same-device ratio, while the envs of one record may have
@@ -40,6 +44,9 @@ HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "brax_scale.json"
 ENVS = ("ant", "halfcheetah", "humanoid")
 ALGOS = ("o2v", "ppo", "brax")
+# controls, run only when named: our ppo at O2V's own GPU preset (the same config but the agent), which tells the
+# options' share of a gap to Brax from the presets'
+CONTROLS = ("ppo_gpu",)
 DEFAULT_STEPS = {"ant": 60_000_000, "halfcheetah": 20_000_000, "humanoid": 50_000_000}
 EVAL_ENVS = 128
 # eval points after the first, per env: an eval episode is 1,000 sequential steps, the cost of ~6 training
@@ -47,22 +54,32 @@ EVAL_ENVS = 128
 EVALS = {"ant": 10, "halfcheetah": 4, "humanoid": 10}
 
 
-def run_config(env: str, algo: str, steps: int, seed: int):
-    """Our TrainConfig for (env, algo); for "brax" the config whose settings Brax's trainer gets."""
+def run_config(env: str, algo: str, steps: int, seed: int, changes: tuple[str, ...] = ()):
+    """Our TrainConfig for (env, algo) with `--set` changes (FIELD=VALUE); for "brax" the config
+    whose settings Brax's trainer gets; "ppo_gpu" is O2V's GPU preset with flat PPO as the agent."""
     from o2v_jax import presets
+    from o2v_jax.config import with_overrides
 
-    base = presets.preset(env, accelerator=True) if algo == "o2v" else presets.brax_ppo(env)
-    config = replace(base, total_steps=steps, seed=seed)
+    if algo in ("o2v", "ppo_gpu"):
+        base = replace(presets.preset(env, accelerator=True), algo="o2v" if algo == "o2v" else "ppo")
+    else:
+        base = presets.brax_ppo(env)
+    config = with_overrides(replace(base, total_steps=steps, seed=seed), list(changes))
     return replace(config, iterations_per_chunk=max(1, config.num_iterations // EVALS[env]))
 
 
-def run_one(env: str, algo: str, steps: int, seed: int) -> dict:
+def run_key(algo: str, changes: tuple[str, ...] = ()) -> str:
+    """A run's key in the record: the agent, then its `--set` changes (an ablation, kept apart)."""
+    return " ".join((algo, *changes))
+
+
+def run_one(env: str, algo: str, steps: int, seed: int, changes: tuple[str, ...] = ()) -> dict:
     from benchmarks.brax_parity import brax_settings_for, train_brax, train_ours
 
-    config = run_config(env, algo, steps, seed)
+    config = run_config(env, algo, steps, seed, changes)
 
     def progress(point):
-        print(f"  {env} {algo} seed {seed}: step {point['step']:,}, eval return {point['eval_return']:.1f}, "
+        print(f"  {env} {run_key(algo, changes)} seed {seed}: step {point['step']:,}, eval return {point['eval_return']:.1f}, "
               f"{point['wall_s']:.0f}s", flush=True)
 
     if algo == "brax":
@@ -162,16 +179,17 @@ def plot_curves(record: dict, path: Path) -> bool:
     if not envs:
         return False
     fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 3.4), squeeze=False)
-    labels = {"o2v": "O2V", "ppo": "PPO (ours)", "brax": "Brax PPO"}
+    labels = {"o2v": "O2V", "ppo": "PPO (ours)", "brax": "Brax PPO", "ppo_gpu": "PPO at O2V's preset"}
     # one colour per agent in every panel, whichever agents an env has run so far
     colours = {algo: f"C{i}" for i, algo in enumerate(ALGOS)}
     for ax, env in zip(axes[0], envs):
-        for algo in ALGOS:
-            seeds = record["results"][env].get(algo)
-            if seeds:
-                steps, means = curve_means(seeds)
-                ax.plot(np.array(steps) / 1e6, means, marker=".", color=colours[algo],
-                        label=f"{labels[algo]} ({len(seeds)})")
+        # the three agents first, in their colours; controls and ablations after them, dashed
+        runs = record["results"][env]
+        keys = [a for a in ALGOS if runs.get(a)] + sorted(k for k in runs if k not in ALGOS and runs[k])
+        for i, key in enumerate(keys):
+            steps, means = curve_means(runs[key])
+            ax.plot(np.array(steps) / 1e6, means, marker=".", color=colours.get(key, f"C{i + len(ALGOS)}"),
+                    linestyle="-" if key in ALGOS else "--", label=f"{labels.get(key, key)} ({len(runs[key])})")
         ax.set(title=f"{env} ({env_devices(record).get(env, '?')})", xlabel="env steps (M)", ylabel="eval return")
         ax.legend(fontsize=8)
     fig.suptitle("Brax scale: mean over seeds (n)")
@@ -200,6 +218,13 @@ def report(record: dict, readme: Path, plots_dir: Path | None = None) -> None:
             for env, algos in record.get("results", {}).items() for algo, seeds in algos.items() if seeds]
     if ends:
         lines += ["", "Last eval (seed 0's step; the budget rounded up to whole iterations): " + ", ".join(ends) + "."]
+    # controls (ppo_gpu: O2V's preset with PPO) and `--set` ablations, each beside its env's three agents
+    others = [(env, key, s) for env, algos in record.get("summary", {}).items() for key, s in algos.items()
+              if key not in ALGOS]
+    if others:
+        lines += ["", "Controls and ablations (ppo_gpu: our PPO at O2V's GPU preset; `--set FIELD=VALUE`: that "
+                  "agent with the change):", "", "| env | run | final | SPS |", "|---|---|---|---|"]
+        lines += [f"| {env} | {key} | {score(s)} | {speed(s)} |" for env, key, s in others]
     if plots_dir is not None and plot_curves(record, plots_dir / "brax_scale_curves.png"):
         lines += ["", "![eval return against steps, mean over seeds](results/brax_scale_curves.png)"]
     start, end = "<!-- RESULTS:brax_scale -->", "<!-- /RESULTS:brax_scale -->"
@@ -223,7 +248,11 @@ def parse_steps(items: list[str]) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.brax_scale", description=__doc__.splitlines()[0])
     p.add_argument("--envs", nargs="+", choices=ENVS, default=list(ENVS))
-    p.add_argument("--algos", nargs="+", choices=ALGOS, default=list(ALGOS))
+    p.add_argument("--algos", nargs="+", choices=ALGOS + CONTROLS, default=list(ALGOS),
+                   help="agents to run (ppo_gpu: our ppo at O2V's GPU preset, a control; not run by default)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="change a TrainConfig or HParams field of our agents (repeatable): an ablation, kept in "
+                        "the record under its own key (e.g. 'o2v discount=0.99') beside the agents' runs")
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--steps", nargs="*", default=[], metavar="ENV=STEPS")
     p.add_argument("--out", default=str(RESULTS))
@@ -243,10 +272,15 @@ def main(argv=None) -> int:
         return 2
     from o2v_jax.config import ConfigError, validate
 
+    changes = tuple(args.set)
+    if changes and "brax" in args.algos:
+        print("error: --set changes our agents' configs; Brax's trainer takes only the settings brax_settings_for "
+              "translates, so run brax without it", file=sys.stderr)
+        return 2
     try:
         for env in args.envs:
             for algo in args.algos:
-                validate(run_config(env, algo, steps[env], 0))
+                validate(run_config(env, algo, steps[env], 0, changes))
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -263,17 +297,17 @@ def main(argv=None) -> int:
     provenance = {"versions": versions(), "host": host()}
     # one flat queue of the runs the record lacks, so that the budget's stop and the end share one exit
     todo = [(seed, env, algo) for seed in range(args.seeds) for env in args.envs for algo in args.algos
-            if f"seed_{seed}" not in record["results"].get(env, {}).get(algo, {})]
+            if f"seed_{seed}" not in record["results"].get(env, {}).get(run_key(algo, changes), {})]
     for seed, env, algo in todo:
         expected, elapsed = longest_run_s(record, env), time.monotonic() - start
         if args.budget_s is not None and expected is not None and elapsed + expected > args.budget_s:
-            print(f"stopping before {env} {algo} seed {seed}: a run of {env} took up to {expected:.0f}s, "
+            print(f"stopping before {env} {run_key(algo, changes)} seed {seed}: a run of {env} took up to {expected:.0f}s, "
                   f"and {args.budget_s - elapsed:.0f}s of --budget-s are left", flush=True)
             break
         record["steps"][env], record["devices"][env], record["provenance"][env] = steps[env], device, provenance
-        r = run_one(env, algo, steps[env], seed)
-        record["results"].setdefault(env, {}).setdefault(algo, {})[f"seed_{seed}"] = r
-        print(f"{env} {algo} seed {seed}: final eval return {r['curve'][-1]['eval_return']:.1f}, "
+        r = run_one(env, algo, steps[env], seed, changes)
+        record["results"].setdefault(env, {}).setdefault(run_key(algo, changes), {})[f"seed_{seed}"] = r
+        print(f"{env} {run_key(algo, changes)} seed {seed}: final eval return {r['curve'][-1]['eval_return']:.1f}, "
               f"steady SPS {r['sps_steady']:,.0f}, wall {r['wall_s']:.0f}s", flush=True)
         save(record, out)
     save(record, out)

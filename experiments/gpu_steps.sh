@@ -64,10 +64,13 @@ case "$STEP:$DEV" in
   # by the time limit loses our ppo (which the parity benchmark measures against Brax's already), not the comparison.
   # A halfcheetah run is ~400 s (session 56: o2v at ten evals did not finish in 540 s on an H200), one per call:
   # --budget-s starts no run that its env's longest recorded one says would end past the time limit
+  # Since session 61 ALGOS=ppo_gpu runs the control (our ppo at O2V's GPU preset) and SET="FIELD=VALUE ..." an
+  # ablation of our agents (e.g. ALGOS=o2v SET="discount=0.99"), each under its own key in the record
   bs:*)
     cp experiments/results/brax_scale.json $OUT/
     timeout ${T:-560} python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v brax ppo} \
-      --budget-s $(( ${T:-560} - 20 )) --out $OUT/brax_scale.json ;;
+      $(for s in ${SET:-}; do printf -- '--set %s ' "$s"; done)--budget-s $(( ${T:-560} - 20 )) \
+      --out $OUT/brax_scale.json ;;
   # `python -m experiments.transfer --todo --device gpu` lists the rows left (none since session 59: all six pairs x
   # o2v ppo dac ran staggered in sessions 55-59); 2M-step pairs took 80-280 s (walker o2v 265-272 s, dac 223-226 s,
   # ppo 150-180 s on an H100; cheetah's three 582 s in one call, DAC cut at 1M), so two fit a call:

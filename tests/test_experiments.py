@@ -161,6 +161,15 @@ def test_brax_scale_steps_and_configs():
     # (20M / 327,680 -> 62 iterations, 15 per chunk -> 5 chunks, the last of two iterations)
     hc = brax_scale.run_config("halfcheetah", "o2v", 20_000_000, 0)
     assert (hc.num_iterations, hc.chunk_iterations, hc.num_chunks) == (62, 15, 5)
+    # the control: O2V's config to the last field but the agent
+    control = brax_scale.run_config("halfcheetah", "ppo_gpu", 20_000_000, 0)
+    assert control.algo == "ppo" and replace(control, algo="o2v") == hc and control.hidden != ppo.hidden
+    # an ablation: the --set change and nothing else; its runs are keyed apart from the agent's
+    ablation = brax_scale.run_config("halfcheetah", "o2v", 20_000_000, 0, ("discount=0.99", "clip_eps=0.2"))
+    assert (ablation.hparams.discount, ablation.hparams.clip_eps, hc.hparams.discount) == (0.99, 0.2, 0.95)
+    assert replace(ablation, hparams=hc.hparams) == hc
+    assert brax_scale.run_key("o2v", ("discount=0.99", "clip_eps=0.2")) == "o2v discount=0.99 clip_eps=0.2"
+    assert brax_scale.run_key("o2v") == "o2v"
 
 
 def test_brax_scale_starts_no_run_that_would_end_past_its_budget(tmp_path, monkeypatch, capsys):
@@ -169,9 +178,9 @@ def test_brax_scale_starts_no_run_that_would_end_past_its_budget(tmp_path, monke
     clock = [0.0]
     monkeypatch.setattr(brax_scale.time, "monotonic", lambda: clock[0])
 
-    def fake_run(env, algo, steps, seed):  # each run takes 300 s of the fake clock
+    def fake_run(env, algo, steps, seed, changes=()):  # each run takes 300 s of the fake clock
         clock[0] += 300.0
-        return dict(_run(100.0, 5.0), wall_s=300.0)
+        return dict(_run(100.0 + len(changes), 5.0), wall_s=300.0)
 
     monkeypatch.setattr(brax_scale, "run_one", fake_run)
     out = tmp_path / "scale.json"
@@ -185,6 +194,17 @@ def test_brax_scale_starts_no_run_that_would_end_past_its_budget(tmp_path, monke
     clock[0] = 0.0
     assert brax_scale.main(argv + ["--budget-s", "650"]) == 0
     assert list(json.loads(out.read_text())["results"]["ant"]) == ["o2v", "brax", "ppo"]
+    # the control and an ablation go in under their own keys; the agents' runs are not run again
+    clock[0] = 0.0
+    assert brax_scale.main(["--envs", "ant", "--algos", "o2v", "ppo_gpu", "--set", "discount=0.9", "--out", str(out)]) == 0
+    runs = json.loads(out.read_text())["results"]["ant"]
+    assert list(runs) == ["o2v", "brax", "ppo", "o2v discount=0.9", "ppo_gpu discount=0.9"] and clock[0] == 600.0
+    assert runs["o2v discount=0.9"]["seed_0"]["curve"][-1]["eval_return"] == 101.0  # the change reached run_one
+    # Brax's trainer takes only translated settings: --set with brax is refused before anything runs
+    before = out.read_text()
+    assert brax_scale.main(["--envs", "ant", "--algos", "brax", "--set", "discount=0.9", "--out", str(out)]) == 2
+    assert brax_scale.main(["--envs", "ant", "--algos", "o2v", "--set", "nonsense=1", "--out", str(out)]) == 2
+    assert out.read_text() == before and clock[0] == 600.0
 
 
 def test_brax_scale_report_table(tmp_path):
@@ -199,6 +219,14 @@ def test_brax_scale_report_table(tmp_path):
     brax_scale.report(record, readme)
     text = readme.read_text()
     assert "| ant | H100 | 60 | 2000 ± 1000 (2) |  | 4000 (1) | 6 |  | 900,000 |" in text
+    assert "Controls and ablations" not in text  # none run: no table
+    with_control = dict(record, results=dict(ant=dict(results["ant"], ppo_gpu={"seed_0": _run(1500.0, 8.0)})))
+    brax_scale.save(with_control, tmp_path / "r.json")
+    brax_scale.report(with_control, readme, tmp_path / "control_plots")  # its curve drawn dashed beside the agents'
+    assert "| ant | ppo_gpu | 1500 (1) | 8 |" in readme.read_text()
+    assert (tmp_path / "control_plots" / "brax_scale_curves.png").stat().st_size > 1000
+    brax_scale.report(record, readme)
+    text = readme.read_text()
     assert text.startswith("head\n") and text.endswith("tail\n") and "old" not in text
     assert "brax_scale_curves.png" not in text  # no plots_dir, no plot
     assert "Last eval (seed 0's step; the budget rounded up to whole iterations): ant o2v 0.0M, ant brax 0.0M." in text
@@ -1301,6 +1329,18 @@ def test_gpu_steps_throughput_fill_goes_on_from_the_cards_own_record(tmp_path, c
     # the carry by unroll 2 x 2
     assert (f"benchmarks.throughput --algos o2v o2vtree o2vunroll o2vtreeunroll --update-unroll 2 --out-dir "
             f"{out_u}/unroll" in unroll.stdout)
+
+
+def test_gpu_steps_pass_the_brax_scale_controls_and_ablations(tmp_path, monkeypatch):
+    monkeypatch.setenv("ALGOS", "o2v ppo_gpu")
+    monkeypatch.setenv("SET", "discount=0.99 clip_eps=0.2")
+    done, out, _ = run_gpu_steps(tmp_path, "NVIDIA H100 80GB HBM3", "bs", "halfcheetah")
+    assert done.returncode == 0, done.stderr
+    assert (f"experiments.brax_scale --envs halfcheetah --algos o2v ppo_gpu --set discount=0.99 --set clip_eps=0.2 "
+            f"--budget-s 540 --out {out}/brax_scale.json") in done.stdout
+    monkeypatch.delenv("SET")
+    plain, out, _ = run_gpu_steps(tmp_path, "NVIDIA H100 80GB HBM3", "bs", "halfcheetah")
+    assert f"--algos o2v ppo_gpu --budget-s 540 --out {out}/brax_scale.json" in plain.stdout
 
 
 def test_gpu_steps_seed_the_brax_scale_record_on_any_card(tmp_path):
