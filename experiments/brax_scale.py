@@ -17,9 +17,9 @@ the agent differs from o2v's run) and `--set FIELD=VALUE` ablations of our agent
 one process-local training of one seed with a Brax-style evaluation (128 stochastic episodes) at
 10 points after the first (halfcheetah: 4); experiments/results/brax_scale.json is rewritten after
 every run, and runs already there with the same steps are skipped, so a call cut off by its time
-limit loses only the run it was in. Each eval point is printed as it comes. `--budget-s S` starts no run that, at the longest wall time of a
-recorded run of its env, would end past S seconds from the start, so a 10-minute call does not
-spend its tail on a run it cannot finish. Each env's runs are one device's (the first that runs
+limit loses only the run it was in. Each eval point is printed as it comes. `--budget-s S` starts
+no run that, at the longest wall time of a recorded run of its env, would end past S seconds from
+the start, so a 10-minute call does not spend its tail on a run it cannot finish. Each env's runs are one device's (the first that runs
 that env), so every ratio of an env is a same-device ratio, while the envs of one record may have
 run on different cards (`devices`); a call that would add another device's runs to an env is
 refused before it trains unless `--out` names another file.
@@ -79,8 +79,8 @@ def run_one(env: str, algo: str, steps: int, seed: int, changes: tuple[str, ...]
     config = run_config(env, algo, steps, seed, changes)
 
     def progress(point):
-        print(f"  {env} {run_key(algo, changes)} seed {seed}: step {point['step']:,}, eval return {point['eval_return']:.1f}, "
-              f"{point['wall_s']:.0f}s", flush=True)
+        print(f"  {env} {run_key(algo, changes)} seed {seed}: step {point['step']:,}, "
+              f"eval return {point['eval_return']:.1f}, {point['wall_s']:.0f}s", flush=True)
 
     if algo == "brax":
         return train_brax(env, brax_settings_for(config, EVALS[env], EVAL_ENVS), seed, progress)
@@ -301,8 +301,8 @@ def main(argv=None) -> int:
     for seed, env, algo in todo:
         expected, elapsed = longest_run_s(record, env), time.monotonic() - start
         if args.budget_s is not None and expected is not None and elapsed + expected > args.budget_s:
-            print(f"stopping before {env} {run_key(algo, changes)} seed {seed}: a run of {env} took up to {expected:.0f}s, "
-                  f"and {args.budget_s - elapsed:.0f}s of --budget-s are left", flush=True)
+            print(f"stopping before {env} {run_key(algo, changes)} seed {seed}: a run of {env} took up to "
+                  f"{expected:.0f}s, and {args.budget_s - elapsed:.0f}s of --budget-s are left", flush=True)
             break
         record["steps"][env], record["devices"][env], record["provenance"][env] = steps[env], device, provenance
         r = run_one(env, algo, steps[env], seed, changes)

@@ -21,10 +21,11 @@ echo "device: $DEV"
 STEP=${1:-auto}
 # auto names the next step: issue 6's Brax-scale runs. Halfcheetah's are an H100's (session 61: o2v 527 s and Brax's
 # PPO 514 s, one per call; our ppo is left), and an env's runs stay on one card, so an H100 runs halfcheetah and any
-# other card humanoid (50M steps at 2,048 envs; no run yet, so the first call learns its length). Issue 4's left are explicit steps: `tp unroll` (the update-loop A/B) and `tp fill`
-# (the sweep points a card's record lacks; `python -m benchmarks.throughput --sweep options seeds envs --seeds 1 4
-# 16 --seed-envs 256 --plan-for CARD` lists them). Issue 3's parity record is complete since session 58, issue 7's
-# transfer rows since session 59, the H100's throughput base sweep since session 60.
+# other card humanoid (50M steps at 2,048 envs; no run yet, so the first call learns its length). Issue 4's left
+# are explicit steps: `tp unroll` (the update-loop A/B) and `tp fill` (the sweep points a card's record lacks;
+# `python -m benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 --seed-envs 256 --plan-for CARD` lists
+# them). Issue 3's parity record is complete since session 58, issue 7's transfer rows since session 59, the H100's
+# throughput base sweep since session 60.
 if [ "$STEP" = auto ]; then
   case "$DEV" in *H100*) set -- bs halfcheetah ;; *) set -- bs humanoid ;; esac
   STEP=$1; echo "auto: $* ${ALGOS:-}"
@@ -62,7 +63,8 @@ case "$STEP:$DEV" in
   # record on any card: its runs at the same steps are skipped, and an env with another card's runs is refused
   # before anything trains. Copy $OUT's file back. O2V and Brax's PPO first, so that a run cut
   # by the time limit loses our ppo (which the parity benchmark measures against Brax's already), not the comparison.
-  # A halfcheetah run is ~400 s (session 56: o2v at ten evals did not finish in 540 s on an H200), one per call:
+  # A halfcheetah run is ~520 s (session 56: o2v at ten evals did not finish in 540 s on an H200; session 61 at four
+  # evals, H100: o2v 527 s, Brax 514 s), one per call:
   # --budget-s starts no run that its env's longest recorded one says would end past the time limit
   # Since session 61 ALGOS=ppo_gpu runs the control (our ppo at O2V's GPU preset) and SET="FIELD=VALUE ..." an
   # ablation of our agents (e.g. ALGOS=o2v SET="discount=0.99"), each under its own key in the record
