@@ -12,17 +12,17 @@ Settings come from one place, `o2v_jax.presets`: our ppo is `--preset brax` (Bra
 its published per-task PPO settings), Brax's trainer gets the same settings translated by
 `benchmarks.brax_parity.brax_settings_for`, and o2v runs its GPU preset (same sizes, envs and
 hyperparameters, the option agent). Two kinds of run tell a gap's causes apart and sit beside the
-three agents under their own keys: the control `ppo_gpu` (our ppo at O2V's GPU preset, so only
-the agent differs from o2v's run) and `--set FIELD=VALUE` ablations of our agents. Every run is
-one process-local training of one seed with a Brax-style evaluation (128 stochastic episodes) at
-10 points after the first (halfcheetah: 4); experiments/results/brax_scale.json is rewritten after
+three agents under their own keys: the control `ppo_gpu` (our ppo at O2V's GPU preset, so only the
+agent differs from o2v's run) and `--set FIELD=VALUE` ablations of our agents. Every run is one
+process-local training of one seed with a Brax-style evaluation (128 stochastic episodes) at 10
+points after the first (halfcheetah: 4); experiments/results/brax_scale.json is rewritten after
 every run, and runs already there with the same steps are skipped, so a call cut off by its time
 limit loses only the run it was in. Each eval point is printed as it comes. `--budget-s S` starts
 no run that, at the longest wall time of a recorded run of its env, would end past S seconds from
-the start, so a 10-minute call does not spend its tail on a run it cannot finish. Each env's runs are one device's (the first that runs
-that env), so every ratio of an env is a same-device ratio, while the envs of one record may have
-run on different cards (`devices`); a call that would add another device's runs to an env is
-refused before it trains unless `--out` names another file.
+the start, so a 10-minute call does not spend its tail on a run it cannot finish. Each env's runs
+are one device's (the first that runs that env), so every ratio of an env is a same-device ratio,
+while the envs of one record may have run on different cards (`devices`); a call that would add
+another device's runs to an env is refused before it trains unless `--out` names another file.
 
 Default budgets fit one run per 10-minute GPU call (raw MJX stepping per batched step on an H100:
 ant 3.0 ms at 4096 envs, halfcheetah ~25 ms): ant 60M, humanoid 50M, halfcheetah 20M (Brax's
