@@ -65,7 +65,10 @@ def run_config(env: str, algo: str, steps: int, seed: int, changes: tuple[str, .
     else:
         base = presets.brax_ppo(env)
     config = with_overrides(replace(base, total_steps=steps, seed=seed), list(changes))
-    return replace(config, iterations_per_chunk=max(1, config.num_iterations // EVALS[env]))
+    # EVALS[env] chunks, rounded up as Brax's trainer rounds its epochs (ceil(steps / (evals x iteration))): the same
+    # eval steps and the same last step as Brax's run. Rounding down (until session 61) gave a chunk more, past the
+    # budget: halfcheetah's 20M ran to 24.6M, a fifth longer than Brax's 21.0M
+    return replace(config, iterations_per_chunk=-(-config.num_iterations // EVALS[env]))
 
 
 def run_key(algo: str, changes: tuple[str, ...] = ()) -> str:

@@ -155,12 +155,24 @@ def test_brax_scale_steps_and_configs():
     o2v, ppo = (brax_scale.run_config("humanoid", a, 50_000_000, 0) for a in ("o2v", "ppo"))
     assert (o2v.algo, ppo.algo, ppo.kernel_init) == ("o2v", "ppo", "lecun_uniform")
     assert (o2v.num_envs, o2v.unroll_length, o2v.hparams) == (ppo.num_envs, ppo.unroll_length, ppo.hparams)
-    # 50M / (2048 envs x 160 steps) -> 153 iterations, 15 per chunk -> 11 chunks (eval points)
-    assert (ppo.num_iterations, ppo.chunk_iterations, ppo.num_chunks) == (153, 15, 11)
+    # 50M / (2048 envs x 160 steps) -> 153 iterations, 16 per chunk -> 10 chunks (eval points after the first)
+    assert (ppo.num_iterations, ppo.chunk_iterations, ppo.num_chunks) == (153, 16, 10)
     # halfcheetah's 1,000-step evals cost as much as ~6 iterations of its physics: 4 after the first, not 10
-    # (20M / 327,680 -> 62 iterations, 15 per chunk -> 5 chunks, the last of two iterations)
+    # (20M / 327,680 -> 62 iterations, 16 per chunk -> 4 chunks)
     hc = brax_scale.run_config("halfcheetah", "o2v", 20_000_000, 0)
-    assert (hc.num_iterations, hc.chunk_iterations, hc.num_chunks) == (62, 15, 5)
+    assert (hc.num_iterations, hc.chunk_iterations, hc.num_chunks) == (62, 16, 4)
+    # whole chunks run (benchmarks.brax_parity.train_ours), so each env's eval steps are those of Brax's trainer,
+    # which takes ceil(steps / (evals x steps per iteration)) iterations an epoch: 21.0M and 62.3M at the end
+    from benchmarks.brax_parity import brax_settings_for
+
+    for env, steps, brax_end in (("halfcheetah", 20_000_000, 20_971_520), ("ant", 60_000_000, 62_259_200)):
+        config = brax_scale.run_config(env, "ppo", steps, 0)
+        settings = brax_settings_for(config, brax_scale.EVALS[env], brax_scale.EVAL_ENVS)
+        per_iteration = settings["batch_size"] * settings["num_minibatches"] * settings["unroll_length"]
+        assert per_iteration == config.steps_per_iteration
+        brax_epoch = -(-settings["num_timesteps"] // ((settings["num_evals"] - 1) * per_iteration))
+        assert config.chunk_iterations == brax_epoch
+        assert config.num_chunks * config.chunk_iterations * config.steps_per_iteration == brax_end
     # the control: O2V's config to the last field but the agent
     control = brax_scale.run_config("halfcheetah", "ppo_gpu", 20_000_000, 0)
     assert control.algo == "ppo" and replace(control, algo="o2v") == hc and control.hidden != ppo.hidden
