@@ -276,6 +276,12 @@ def main(argv=None) -> int:
     from o2v_jax.config import ConfigError, validate
 
     changes = tuple(args.set)
+    owned = {"total_steps": "--steps ENV=STEPS", "iterations_per_chunk": "EVALS (the eval points)"}
+    for item in changes:
+        field = item.partition("=")[0].strip()
+        if field in owned:
+            print(f"error: --set {item}: brax_scale sets that field itself, from {owned[field]}", file=sys.stderr)
+            return 2
     if changes and "brax" in args.algos:
         print("error: --set changes our agents' configs; Brax's trainer takes only the settings brax_settings_for "
               "translates, so run brax without it", file=sys.stderr)

@@ -216,6 +216,9 @@ def test_brax_scale_starts_no_run_that_would_end_past_its_budget(tmp_path, monke
     before = out.read_text()
     assert brax_scale.main(["--envs", "ant", "--algos", "brax", "--set", "discount=0.9", "--out", str(out)]) == 2
     assert brax_scale.main(["--envs", "ant", "--algos", "o2v", "--set", "nonsense=1", "--out", str(out)]) == 2
+    # the budget and the eval points are brax_scale's own: the record's steps would not say what ran
+    for owned in ("total_steps=1000", "iterations_per_chunk=3"):
+        assert brax_scale.main(["--envs", "ant", "--algos", "o2v", "--set", owned, "--out", str(out)]) == 2
     assert out.read_text() == before and clock[0] == 600.0
 
 
