@@ -208,7 +208,8 @@ def test_brax_scale_starts_no_run_that_would_end_past_its_budget(tmp_path, monke
     assert list(json.loads(out.read_text())["results"]["ant"]) == ["o2v", "brax", "ppo"]
     # the control and an ablation go in under their own keys; the agents' runs are not run again
     clock[0] = 0.0
-    assert brax_scale.main(["--envs", "ant", "--algos", "o2v", "ppo_gpu", "--set", "discount=0.9", "--out", str(out)]) == 0
+    control = ["--envs", "ant", "--algos", "o2v", "ppo_gpu", "--set", "discount=0.9", "--out", str(out)]
+    assert brax_scale.main(control) == 0
     runs = json.loads(out.read_text())["results"]["ant"]
     assert list(runs) == ["o2v", "brax", "ppo", "o2v discount=0.9", "ppo_gpu discount=0.9"] and clock[0] == 600.0
     assert runs["o2v discount=0.9"]["seed_0"]["curve"][-1]["eval_return"] == 101.0  # the change reached run_one
