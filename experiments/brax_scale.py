@@ -44,9 +44,9 @@ HERE = Path(__file__).parent
 RESULTS = HERE / "results" / "brax_scale.json"
 ENVS = ("ant", "halfcheetah", "humanoid")
 ALGOS = ("o2v", "ppo", "brax")
-# controls, run only when named: our ppo at O2V's own GPU preset (the same config but the agent), which tells the
-# options' share of a gap to Brax from the presets'
-CONTROLS = ("ppo_gpu",)
+# controls, run only when named, each the agent it trains at O2V's own GPU preset: ppo_gpu (the same config but the
+# agent) tells the options' share of a gap to Brax from the presets'
+CONTROLS = {"ppo_gpu": "ppo"}
 DEFAULT_STEPS = {"ant": 60_000_000, "halfcheetah": 20_000_000, "humanoid": 50_000_000}
 EVAL_ENVS = 128
 # eval points after the first, per env: an eval episode is 1,000 sequential steps, the cost of ~6 training
@@ -60,8 +60,8 @@ def run_config(env: str, algo: str, steps: int, seed: int, changes: tuple[str, .
     from o2v_jax import presets
     from o2v_jax.config import with_overrides
 
-    if algo in ("o2v", "ppo_gpu"):
-        base = replace(presets.preset(env, accelerator=True), algo="o2v" if algo == "o2v" else "ppo")
+    if algo == "o2v" or algo in CONTROLS:
+        base = replace(presets.preset(env, accelerator=True), algo=CONTROLS.get(algo, algo))
     else:
         base = presets.brax_ppo(env)
     config = with_overrides(replace(base, total_steps=steps, seed=seed), list(changes))
@@ -251,7 +251,7 @@ def parse_steps(items: list[str]) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.brax_scale", description=__doc__.splitlines()[0])
     p.add_argument("--envs", nargs="+", choices=ENVS, default=list(ENVS))
-    p.add_argument("--algos", nargs="+", choices=ALGOS + CONTROLS, default=list(ALGOS),
+    p.add_argument("--algos", nargs="+", choices=ALGOS + tuple(CONTROLS), default=list(ALGOS),
                    help="agents to run (ppo_gpu: our ppo at O2V's GPU preset, a control; not run by default)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="change a TrainConfig or HParams field of our agents (repeatable): an ablation, kept in "
