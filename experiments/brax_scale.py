@@ -181,7 +181,9 @@ def plot_curves(record: dict, path: Path) -> bool:
     envs = [e for e in ENVS if record.get("results", {}).get(e)]
     if not envs:
         return False
-    fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 3.4), squeeze=False)
+    # legends go below the panels, so that a long ablation label never hides a curve; the figure grows with them
+    most_runs = max(sum(1 for runs in record["results"][e].values() if runs) for e in envs)
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 3.4 + 0.22 * most_runs), squeeze=False)
     labels = {"o2v": "O2V", "ppo": "PPO (ours)", "brax": "Brax PPO", "ppo_gpu": "PPO at O2V's preset"}
     # one colour per agent in every panel, whichever agents an env has run so far
     colours = {algo: f"C{i}" for i, algo in enumerate(ALGOS)}
@@ -194,7 +196,7 @@ def plot_curves(record: dict, path: Path) -> bool:
             ax.plot(np.array(steps) / 1e6, means, marker=".", color=colours.get(key, f"C{i + len(ALGOS)}"),
                     linestyle="-" if key in ALGOS else "--", label=f"{labels.get(key, key)} ({len(runs[key])})")
         ax.set(title=f"{env} ({env_devices(record).get(env, '?')})", xlabel="env steps (M)", ylabel="eval return")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2))
     fig.suptitle("Brax scale: mean over seeds (n)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

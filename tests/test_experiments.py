@@ -1253,7 +1253,7 @@ def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
 
     h100, out, repo = run_gpu_steps(tmp_path, "NVIDIA H100 80GB HBM3", "auto")
     assert h100.returncode == 0, h100.stderr
-    assert "experiments.brax_scale --envs halfcheetah --algos o2v brax ppo" in h100.stdout
+    assert "experiments.brax_scale --envs halfcheetah --algos ppo_gpu" in h100.stdout
     assert "experiments.transfer" not in h100.stdout and "brax_parity" not in h100.stdout
     # the parity step is done: the H100 record has three seeds a side, Brax's with diagnostics, and a summary
     # (session 58); while it lacked ours, auto on an H100 ran them (session 55 found it running seeds all skipped)
@@ -1272,11 +1272,12 @@ def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
     base = {r["name"]: r.get("date") for r in throughput if (r["num_envs"], r["num_seeds"]) == (4096, 1)
             and r["num_options"] in (0, 4) and r["name"] in ("mjx_random", "brax_ppo", "ours_ppo", "ours_o2v", "ours_dac")}
     assert len(base) == 5 and None not in base.values() and len(set(base.values())) == 1, base
-    # and halfcheetah's Brax-scale runs are an H100's and lack an agent (session 61: o2v and Brax's PPO): once it has
-    # its three, move the H100's auto on
+    # and halfcheetah's Brax-scale runs are an H100's, with its three agents (session 62) but not the control that
+    # says whether O2V's preset or O2V falls behind: once it has it, move the H100's auto on
     scale = json.loads((repo / "experiments/results/brax_scale.json").read_text())
     assert scale["devices"]["halfcheetah"].startswith("NVIDIA H100")
-    assert set(scale["results"]["halfcheetah"]) < {"o2v", "brax", "ppo"}, "halfcheetah's runs are in: move auto on"
+    assert {"o2v", "brax", "ppo"} <= set(scale["results"]["halfcheetah"])
+    assert "ppo_gpu" not in scale["results"]["halfcheetah"], "halfcheetah's control is in: move auto on"
     # a halfcheetah run is ~520 s: no second one starts inside the call's default 560 s limit (session 56)
     assert "--budget-s 540" in h100.stdout
 
