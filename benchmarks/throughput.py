@@ -71,9 +71,20 @@ def env_row_name(random_actions: bool) -> str:
     return f"mjx_{'random' if random_actions else 'zero'}"
 
 
-def ours_row_name(algo: str, brax_networks: bool = False, update_carry: str = "flat", update_unroll: int = 1) -> str:
+def preset_unroll(env: str) -> int:
+    """The update loop's unroll of `env`'s GPU preset: what a row without `_unrollN` in its name ran."""
+    from o2v_jax import presets
+
+    return presets.preset(env, accelerator=True).update_unroll
+
+
+def ours_row_name(algo: str, brax_networks: bool = False, update_carry: str = "flat", update_unroll: int | None = None,
+                  preset_unroll: int = 1) -> str:
+    """`_unrollN` names an unroll other than the preset's (preset_unroll): rows of the preset keep one name when
+    the preset changes (since session 62 the GPU preset's is 2, before it 1; each row records its own)."""
+    unrolled = update_unroll is not None and update_unroll != preset_unroll
     return (f"ours_{algo}" + ("_braxnet" if brax_networks else "") + ("_tree" if update_carry == "tree" else "")
-            + (f"_unroll{update_unroll}" if update_unroll > 1 else ""))
+            + (f"_unroll{update_unroll}" if unrolled else ""))
 
 
 def row_options(algo: str, num_options: int) -> int:
@@ -118,7 +129,7 @@ def measure_env(env_name: str, num_envs: int, steps: int, random_actions: bool, 
 
 def measure_ours(algo: str, env_name: str, num_envs: int, num_options: int, num_seeds: int, sizes: dict,
                  breakdown: bool = False, brax_networks: bool = False, update_carry: str = "flat",
-                 update_unroll: int = 1) -> dict:
+                 update_unroll: int | None = None) -> dict:
     import jax
 
     from o2v_jax import presets
@@ -128,9 +139,10 @@ def measure_ours(algo: str, env_name: str, num_envs: int, num_options: int, num_
     # Brax-scale settings whatever the device; brax_networks: `--preset brax` (Brax's PPO networks)
     config = presets.brax_ppo(env_name) if brax_networks else presets.preset(env_name, accelerator=True)
     unroll = config.unroll_length
+    preset_loop_unroll = config.update_unroll
     config = replace(config, algo=algo, num_envs=num_envs, num_options=num_options, num_seeds=num_seeds,
                      iterations_per_chunk=sizes["chunk_iterations"], update_carry=update_carry,
-                     update_unroll=update_unroll,
+                     update_unroll=preset_loop_unroll if update_unroll is None else update_unroll,
                      total_steps=sizes["chunks"] * sizes["chunk_iterations"] * num_envs * unroll)
     trainer = make_train(config)
     t0 = time.perf_counter()
@@ -153,10 +165,11 @@ def measure_ours(algo: str, env_name: str, num_envs: int, num_options: int, num_
     extra = {"rollout_ms": None, "iteration_ms": round(iteration_ms, 3)}
     if breakdown:
         extra["rollout_ms"] = round(rollout_ms(trainer, state), 3)
-    return row(ours_row_name(algo, brax_networks, update_carry, update_unroll), algo, env_name, num_envs,
-               row_options(algo, num_options), num_seeds, compile_s,
+    return row(ours_row_name(algo, brax_networks, update_carry, update_unroll, preset_loop_unroll), algo, env_name,
+               num_envs, row_options(algo, num_options), num_seeds, compile_s,
                per_chunk / np.median(times[1:] or times), overall, mem, init_s=round(t_init, 2),
-               unroll_length=unroll, first_chunk_s=round(times[0], 3), **extra)
+               unroll_length=unroll, first_chunk_s=round(times[0], 3), update_carry=config.update_carry,
+               update_unroll=config.update_unroll, **extra)
 
 
 def rollout_ms(trainer, state, repeats: int = 5) -> float:
@@ -237,8 +250,9 @@ def run_sweeps(args, sizes, out_dir: Path, plan_for: str | None = None) -> list:
         rows.append(r)
         write([r], out_dir)  # row by row: a call cut off by its time limit keeps what it measured
 
-    def ours(algo, num_envs, num_options, num_seeds, brax_networks=False, update_carry="flat", update_unroll=1, **kw):
-        if wanted(ours_row_name(algo, brax_networks, update_carry, update_unroll), num_envs,
+    def ours(algo, num_envs, num_options, num_seeds, brax_networks=False, update_carry="flat", update_unroll=None,
+             **kw):
+        if wanted(ours_row_name(algo, brax_networks, update_carry, update_unroll, preset_unroll(env)), num_envs,
                   row_options(algo, num_options), num_seeds):
             add(measure_ours(algo, env, num_envs, num_options, num_seeds, sizes, brax_networks=brax_networks,
                              update_carry=update_carry, update_unroll=update_unroll, **kw))
@@ -360,8 +374,9 @@ def main(argv=None) -> int:
                         "(zero: raw stepping with zero actions; braxnet: our ppo with --preset brax; "
                         "o2vtree: o2v with update_carry='tree'; o2vunroll: o2v with each --update-unroll; "
                         "o2vtreeunroll: both)")
-    p.add_argument("--update-unroll", type=int, nargs="+", default=[4],
-                   help="minibatch steps per update-loop body of the o2vunroll rows (TrainConfig.update_unroll)")
+    p.add_argument("--update-unroll", type=int, nargs="+", default=[1],
+                   help="minibatch steps per update-loop body of the o2vunroll rows (TrainConfig.update_unroll; "
+                        "the o2v rows run the GPU preset's, 2): 1 is the rolled loop")
     p.add_argument("--options", type=int, nargs="+", default=None, help="K values of the options sweep")
     p.add_argument("--options-algos", nargs="+", choices=("o2v", "dac"), default=["o2v", "dac"],
                    help="algorithms of the options sweep, in this order")
@@ -389,6 +404,10 @@ def main(argv=None) -> int:
         return 2
     if args.env not in ENV_NAMES:
         print(f"error: unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}", file=sys.stderr)
+        return 2
+    if any(a in args.algos for a in ("o2vunroll", "o2vtreeunroll")) and preset_unroll(args.env) in args.update_unroll:
+        print(f"error: --update-unroll {preset_unroll(args.env)} is the GPU preset's: the o2v and o2vtree rows "
+              "measure it", file=sys.stderr)
         return 2
     import jax
 

@@ -99,10 +99,11 @@ case "$STEP:$DEV" in
       # into a side record ($OUT/unroll), so the card's record keeps its base sweep's same-process rows
       # (session 61, H100: N = 2 / 4 / 8 ran 2.2 / 2.6 / 2.7% faster than rolled). Since then Brax's PPO runs in it
       # too, so that the unrolled O2V's ratio to Brax comes from one process (the target's measure), and the rows
-      # are a 2 x 2 of flat / tree carry by rolled / N = 2 (session 14: the tree carry alone 1.4%); session 61's raw
-      # and four O2V rows took 358 s, so with Brax's ~100 s this is ~470 s
+      # are a 2 x 2 of flat / tree carry by rolled / N = 2 (session 14: the tree carry alone 1.4%); 473 s in session
+      # 62, whose N = 2 ran 2.7% faster than rolled again, so the GPU preset's unroll is 2 since: the o2v rows run
+      # it and the o2vunroll rows UNROLL (default 1, the rolled loop)
       unroll) timeout ${T:-560} python -m benchmarks.throughput --algos o2v o2vtree o2vunroll o2vtreeunroll \
-                --update-unroll ${UNROLL:-2} --out-dir $OUT/unroll ;;
+                --update-unroll ${UNROLL:-1} --out-dir $OUT/unroll ;;
       *) echo "tp base|fill|unroll, not $2"; exit 2 ;;
     esac ;;
   flags:*)

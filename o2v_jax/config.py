@@ -148,7 +148,8 @@ class TrainConfig:
     update_unroll: int = 1
     """Minibatch steps per pass of the update loop's body (`lax.scan`'s unroll). Same steps in the
     same order; on a GPU each loop iteration costs a launch of its own and XLA fuses only inside
-    one body, so >1 trades compile time for fewer, larger fusions (see benchmarks/README.md)."""
+    one body, so >1 trades compile time for fewer, larger fusions (see benchmarks/README.md); the GPU
+    presets take 2."""
     iterations_per_chunk: int = 0
     """Iterations per jitted chunk between host logs; 0 picks about 20 log points per run."""
     seed: int = 0

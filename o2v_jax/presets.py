@@ -22,9 +22,11 @@ def gpu_base(env: str) -> TrainConfig:
     # 4 epochs, clip 0.3, discount 0.97, reward scaling 10, entropy 1e-2, no gradient clipping,
     # Brax's value network (5 x 256 swish). With clipping at 0.5 the critic's gradient (norm
     # ~300 at this reward scale) left the policies almost no step (return 307 at 62M on ant).
+    # Two minibatch steps per update-loop body: the same steps, and 2.2% / 2.7% more O2V SPS than the rolled loop
+    # on ant at 4096 envs in two processes on an H100 (sessions 61 and 62; benchmarks/README.md)
     return TrainConfig(
         env=env, total_steps=50_000_000, num_envs=4096, unroll_length=80, num_epochs=4, num_minibatches=32,
-        critic_hidden=(256,) * 5, critic_activation="swish",
+        critic_hidden=(256,) * 5, critic_activation="swish", update_unroll=2,
         hparams=HParams(discount=0.97, gae_lambda=0.95, clip_eps=0.3, learning_rate=3e-4, max_grad_norm=0.0,
                         reward_scaling=10.0, action_entropy_coef=1e-2, option_entropy_coef=1e-2),
     )

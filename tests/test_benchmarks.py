@@ -191,24 +191,31 @@ def test_throughput_base_sweep_measures_o2v_with_each_update_carry(monkeypatch, 
 
     calls = []
     monkeypatch.setattr(throughput, "measure_ours", lambda algo, env, n, k, seeds, sizes, **kw: calls.append(
-        (algo, kw.get("update_carry", "flat"), kw.get("update_unroll", 1))) or {"name": algo})
+        (algo, kw.get("update_carry", "flat"), kw.get("update_unroll"))) or {"name": algo})
     monkeypatch.setattr(throughput, "measure_env", lambda *a, **kw: {"name": "env"})
     monkeypatch.setattr(throughput, "write", lambda rows, out_dir: tmp_path / "t.json")
     assert throughput.main(["--algos", "o2v", "o2vtree", "--no-brax", "--out-dir", str(tmp_path)]) == 0
-    assert calls == [("o2v", "flat", 1), ("o2v", "tree", 1)]
+    # None: the preset's unroll (the GPU preset's 2 since session 62)
+    assert calls == [("o2v", "flat", None), ("o2v", "tree", None)]
+    assert throughput.preset_unroll("ant") == 2
     # o2vunroll: one O2V row per --update-unroll, each under its own name, so --missing tells them apart
     calls.clear()
-    args = ["--algos", "o2v", "o2vunroll", "--update-unroll", "2", "8", "--no-brax", "--out-dir", str(tmp_path)]
+    args = ["--algos", "o2v", "o2vunroll", "--update-unroll", "1", "8", "--no-brax", "--out-dir", str(tmp_path)]
     assert throughput.main(args) == 0
-    assert calls == [("o2v", "flat", 1), ("o2v", "flat", 2), ("o2v", "flat", 8)]
-    assert [throughput.ours_row_name("o2v", update_unroll=n) for n in (1, 2)] == ["ours_o2v", "ours_o2v_unroll2"]
+    assert calls == [("o2v", "flat", None), ("o2v", "flat", 1), ("o2v", "flat", 8)]
+    # a name says an unroll other than the preset's, so the preset's rows keep their name across its change
+    names = [throughput.ours_row_name("o2v", update_unroll=n, preset_unroll=2) for n in (None, 1, 2, 8)]
+    assert names == ["ours_o2v", "ours_o2v_unroll1", "ours_o2v", "ours_o2v_unroll8"]
     # o2vtreeunroll: both changes at once, so that o2v, o2vtree, o2vunroll and it are a 2 x 2 in one process
     calls.clear()
-    assert throughput.main(["--algos", "o2v", "o2vtree", "o2vunroll", "o2vtreeunroll", "--update-unroll", "2",
+    assert throughput.main(["--algos", "o2v", "o2vtree", "o2vunroll", "o2vtreeunroll", "--update-unroll", "1",
                             "--no-brax", "--out-dir", str(tmp_path)]) == 0
-    assert calls == [("o2v", "flat", 1), ("o2v", "tree", 1), ("o2v", "flat", 2), ("o2v", "tree", 2)]
-    assert throughput.ours_row_name("o2v", update_carry="tree", update_unroll=2) == "ours_o2v_tree_unroll2"
+    assert calls == [("o2v", "flat", None), ("o2v", "tree", None), ("o2v", "flat", 1), ("o2v", "tree", 1)]
+    assert throughput.ours_row_name("o2v", update_carry="tree", update_unroll=1, preset_unroll=2) == \
+        "ours_o2v_tree_unroll1"
     assert throughput.main(args[:4] + ["0", "--out-dir", str(tmp_path)]) == 2
+    # the preset's own unroll as an o2vunroll row would be the o2v row twice under one name
+    assert throughput.main(args[:4] + ["2", "--out-dir", str(tmp_path)]) == 2
 
 
 def test_throughput_missing_measures_only_what_the_record_lacks_in_the_sweeps_order(monkeypatch, tmp_path, capsys):

@@ -1343,8 +1343,9 @@ def test_gpu_steps_throughput_fill_goes_on_from_the_cards_own_record(tmp_path, c
     unroll, out_u, _ = run_gpu_steps(tmp_path / "u", "NVIDIA H100 80GB HBM3", "tp", "unroll")
     assert unroll.returncode == 0, unroll.stderr
     # Brax's PPO in the same process since session 61 (the unrolled O2V's ratio to it is the target's measure), and
-    # the carry by unroll 2 x 2
-    assert (f"benchmarks.throughput --algos o2v o2vtree o2vunroll o2vtreeunroll --update-unroll 2 --out-dir "
+    # the carry by unroll 2 x 2: since session 62 the o2v rows run the GPU preset's unroll (2), the o2vunroll rows
+    # the rolled loop
+    assert (f"benchmarks.throughput --algos o2v o2vtree o2vunroll o2vtreeunroll --update-unroll 1 --out-dir "
             f"{out_u}/unroll" in unroll.stdout)
 
 
