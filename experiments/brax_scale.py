@@ -17,7 +17,9 @@ agent differs from o2v's run) and `--set FIELD=VALUE` ablations of our agents. E
 process-local training of one seed with a Brax-style evaluation (128 stochastic episodes) at 10
 points after the first (halfcheetah: 4); experiments/results/brax_scale.json is rewritten after
 every run, and runs already there with the same steps are skipped, so a call cut off by its time
-limit loses only the run it was in. Each eval point is printed as it comes. `--budget-s S` starts
+limit loses only the run it was in. Each eval point is printed as it comes and saved as the run's
+`cut` curve until it ends, so a run the limit kills still says how far it got, and `--budget-s`
+reads its last eval time as the least such a run takes. `--budget-s S` starts
 no run that, at the longest wall time of a recorded run of its env, would end past S seconds from
 the start, so a 10-minute call does not spend its tail on a run it cannot finish. Each env's runs
 are one device's (the first that runs that env), so every ratio of an env is a same-device ratio,
@@ -76,7 +78,9 @@ def run_key(algo: str, changes: tuple[str, ...] = ()) -> str:
     return " ".join((algo, *changes))
 
 
-def run_one(env: str, algo: str, steps: int, seed: int, changes: tuple[str, ...] = ()) -> dict:
+def run_one(env: str, algo: str, steps: int, seed: int, changes: tuple[str, ...] = (), on_point=None) -> dict:
+    """One run's result; `on_point(point)` sees each eval point as it comes (main keeps them as the run's
+    cut curve, so a run that a call's time limit kills still says how far it got)."""
     from benchmarks.brax_parity import brax_settings_for, train_brax, train_ours
 
     config = run_config(env, algo, steps, seed, changes)
@@ -84,6 +88,8 @@ def run_one(env: str, algo: str, steps: int, seed: int, changes: tuple[str, ...]
     def progress(point):
         print(f"  {env} {run_key(algo, changes)} seed {seed}: step {point['step']:,}, "
               f"eval return {point['eval_return']:.1f}, {point['wall_s']:.0f}s", flush=True)
+        if on_point is not None:
+            on_point(point)
 
     if algo == "brax":
         return train_brax(env, brax_settings_for(config, EVALS[env], EVAL_ENVS), seed, progress)
@@ -92,9 +98,26 @@ def run_one(env: str, algo: str, steps: int, seed: int, changes: tuple[str, ...]
 
 def longest_run_s(record: dict, env: str) -> float | None:
     """The longest wall time of any recorded run of `env` (None before the first): what the next one
-    is expected to take."""
+    is expected to take. A cut run's last eval time counts too: a run of that env takes at least as long."""
     walls = [r["wall_s"] for runs in record["results"].get(env, {}).values() for r in runs.values() if "wall_s" in r]
+    walls += [r["curve"][-1]["wall_s"] for runs in record.get("cut", {}).get(env, {}).values() for r in runs.values()
+              if r["curve"]]
     return max(walls) if walls else None
+
+
+def keep_cut_point(record: dict, env: str, key: str, seed: int, point: dict) -> None:
+    """Add an eval point to the run's cut curve: what the record keeps of a run until it finishes."""
+    runs = record.setdefault("cut", {}).setdefault(env, {}).setdefault(key, {})
+    runs.setdefault(f"seed_{seed}", {"curve": []})["curve"].append(point)
+
+
+def drop_cut(record: dict, env: str, key: str, seed: int) -> None:
+    """A finished run's cut curve goes: its result holds the whole curve."""
+    cut = record.get("cut", {})
+    cut.get(env, {}).get(key, {}).pop(f"seed_{seed}", None)
+    for table in (cut.get(env, {}), cut):
+        for name in [k for k, v in table.items() if not v]:
+            del table[name]
 
 
 def summarize(results: dict) -> dict:
@@ -131,7 +154,7 @@ def load(path: Path, device: str, steps: dict, envs=ENVS) -> dict:
     every ratio of an env is a same-device ratio: ValueError (before anything trains) where one of
     `envs` (this call's) has runs on another device, or `path` cannot be read, rather than writing
     over them. This call's envs keep their runs only at the same steps; the other envs keep theirs."""
-    record = {"devices": {}, "provenance": {}, "steps": {}, "results": {}}
+    record = {"devices": {}, "provenance": {}, "steps": {}, "results": {}, "cut": {}}
     if not path.exists():
         return record
     try:
@@ -150,6 +173,15 @@ def load(path: Path, device: str, steps: dict, envs=ENVS) -> dict:
             for key, table in (("devices", devices), ("provenance", provenance)):
                 if env in table:
                     record[key][env] = table[env]
+    # cut curves (runs a call's limit killed) stay beside their env's runs; an env with only cut runs keeps them
+    # where they say something about this call's: the same steps on the same device (or another env's)
+    for env, cut in old.get("cut", {}).items():
+        same = old["steps"].get(env) == steps.get(env) and devices.get(env) == device
+        if env in record["results"] or env not in envs or same:
+            record["cut"][env] = cut
+            for key, table in (("steps", old["steps"]), ("devices", devices), ("provenance", provenance)):
+                if env in table:
+                    record[key].setdefault(env, table[env])
     return record
 
 
@@ -230,6 +262,12 @@ def report(record: dict, readme: Path, plots_dir: Path | None = None) -> None:
         lines += ["", "Controls and ablations (ppo_gpu: our PPO at O2V's GPU preset; `--set FIELD=VALUE`: that "
                   "agent with the change):", "", "| env | run | final | SPS |", "|---|---|---|---|"]
         lines += [f"| {env} | {key} | {score(s)} | {speed(s)} |" for env, key, s in others]
+    cut = [f"{env} {key} {seed} at {r['curve'][-1]['step'] / 1e6:.1f}M steps (eval {r['curve'][-1]['eval_return']:.0f}, "
+           f"{r['curve'][-1]['wall_s']:.0f} s)" for env, keys in record.get("cut", {}).items()
+           for key, seeds in keys.items() for seed, r in seeds.items() if r["curve"]]
+    if cut:
+        lines += ["", "Cut by a call's time limit before their end (no final; `cut` in the record): " + ", ".join(cut)
+                  + "."]
     if plots_dir is not None and plot_curves(record, plots_dir / "brax_scale_curves.png"):
         lines += ["", "![eval return against steps, mean over seeds](results/brax_scale_curves.png)"]
     start, end = "<!-- RESULTS:brax_scale -->", "<!-- /RESULTS:brax_scale -->"
@@ -316,8 +354,16 @@ def main(argv=None) -> int:
                   f"{expected:.0f}s, and {args.budget_s - elapsed:.0f}s of --budget-s are left", flush=True)
             break
         record["steps"][env], record["devices"][env], record["provenance"][env] = steps[env], device, provenance
-        r = run_one(env, algo, steps[env], seed, changes)
-        record["results"].setdefault(env, {}).setdefault(run_key(algo, changes), {})[f"seed_{seed}"] = r
+        key = run_key(algo, changes)
+        drop_cut(record, env, key, seed)  # an earlier call's cut curve of this run: this one starts it again
+
+        def on_point(point, env=env, key=key, seed=seed):
+            keep_cut_point(record, env, key, seed, point)
+            save(record, out)
+
+        r = run_one(env, algo, steps[env], seed, changes, on_point=on_point)
+        drop_cut(record, env, key, seed)
+        record["results"].setdefault(env, {}).setdefault(key, {})[f"seed_{seed}"] = r
         print(f"{env} {run_key(algo, changes)} seed {seed}: final eval return {r['curve'][-1]['eval_return']:.1f}, "
               f"steady SPS {r['sps_steady']:,.0f}, wall {r['wall_s']:.0f}s", flush=True)
         save(record, out)

@@ -66,7 +66,8 @@ case "$STEP:$DEV" in
   # by the time limit loses our ppo (which the parity benchmark measures against Brax's already), not the comparison.
   # A halfcheetah run is ~520 s (session 56: o2v at ten evals did not finish in 540 s on an H200; session 61 at four
   # evals, H100: o2v 527 s, Brax 514 s), one per call:
-  # --budget-s starts no run that its env's longest recorded one says would end past the time limit
+  # --budget-s starts no run that its env's longest recorded one says would end past the time limit; since session
+  # 62 a run the limit kills keeps its eval points in the record (`cut`), which --budget-s reads as its least length
   # Since session 61 ALGOS=ppo_gpu runs the control (our ppo at O2V's GPU preset) and SET="FIELD=VALUE ..." an
   # ablation of our agents (e.g. ALGOS=o2v SET="discount=0.99"), each under its own key in the record
   bs:*)

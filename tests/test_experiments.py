@@ -190,7 +190,7 @@ def test_brax_scale_starts_no_run_that_would_end_past_its_budget(tmp_path, monke
     clock = [0.0]
     monkeypatch.setattr(brax_scale.time, "monotonic", lambda: clock[0])
 
-    def fake_run(env, algo, steps, seed, changes=()):  # each run takes 300 s of the fake clock
+    def fake_run(env, algo, steps, seed, changes=(), on_point=None):  # each run takes 300 s of the fake clock
         clock[0] += 300.0
         return dict(_run(100.0 + len(changes), 5.0), wall_s=300.0)
 
@@ -221,6 +221,53 @@ def test_brax_scale_starts_no_run_that_would_end_past_its_budget(tmp_path, monke
     for owned in ("total_steps=1000", "iterations_per_chunk=3"):
         assert brax_scale.main(["--envs", "ant", "--algos", "o2v", "--set", owned, "--out", str(out)]) == 2
     assert out.read_text() == before and clock[0] == 600.0
+
+
+def test_brax_scale_keeps_a_cut_runs_curve_and_budgets_by_it(tmp_path, monkeypatch, capsys):
+    """A call's time limit kills the process mid-run: the eval points it reached stay in the record (`cut`), the
+    report names them, and --budget-s counts the run as at least that long (session 61: humanoid's first run
+    would otherwise record nothing, and the next call would start it again blind)."""
+    from experiments import brax_scale
+
+    clock = [0.0]
+    monkeypatch.setattr(brax_scale.time, "monotonic", lambda: clock[0])
+
+    class Killed(BaseException):  # the limit's signal: nothing after it runs
+        pass
+
+    def killed_run(env, algo, steps, seed, changes=(), on_point=None):
+        for step, wall in ((0, 60.0), (5, 400.0)):
+            on_point({"step": step, "eval_return": 7.0 + step, "wall_s": wall})
+        raise Killed  # what the file holds when the limit's signal ends the process here
+
+    monkeypatch.setattr(brax_scale, "run_one", killed_run)
+    out = tmp_path / "scale.json"
+    argv = ["--envs", "humanoid", "--algos", "o2v", "--out", str(out)]
+    with pytest.raises(Killed):
+        brax_scale.main(argv + ["--budget-s", "540"])
+    record = json.loads(out.read_text())
+    assert record["results"] == {} and record["summary"] == {}  # no final: nothing in the table
+    assert [p["step"] for p in record["cut"]["humanoid"]["o2v"]["seed_0"]["curve"]] == [0, 5]
+    assert brax_scale.longest_run_s(record, "humanoid") == 400.0
+    # a cut curve says how long a run takes on its own card at its steps, nowhere else
+    here, steps = record["devices"]["humanoid"], brax_scale.parse_steps([])
+    assert brax_scale.load(out, here, steps)["cut"] == record["cut"]
+    assert brax_scale.load(out, "another card", steps)["cut"] == {}
+    assert brax_scale.load(out, here, dict(steps, humanoid=10))["cut"] == {}
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- RESULTS:brax_scale -->\n<!-- /RESULTS:brax_scale -->\n")
+    brax_scale.report(record, readme)
+    assert "humanoid o2v seed_0 at 0.0M steps (eval 12, 400 s)" in readme.read_text()
+    # the next call knows the run takes over 400 s: with 300 s of budget it starts nothing
+    capsys.readouterr()
+    assert brax_scale.main(argv + ["--budget-s", "300"]) == 0
+    assert "stopping before humanoid o2v seed 0: a run of humanoid took up to 400s" in capsys.readouterr().out
+    # a run that ends replaces its cut curve with its result
+    monkeypatch.setattr(brax_scale, "run_one", lambda *a, on_point=None, **kw: (on_point(
+        {"step": 0, "eval_return": 1.0, "wall_s": 1.0}), dict(_run(900.0, 5.0), wall_s=450.0))[1])
+    assert brax_scale.main(argv) == 0
+    record = json.loads(out.read_text())
+    assert record["cut"] == {} and record["results"]["humanoid"]["o2v"]["seed_0"]["wall_s"] == 450.0
 
 
 def test_brax_scale_report_table(tmp_path):
