@@ -94,8 +94,11 @@ case "$STEP:$DEV" in
     [ -f "$F" ] && cp "$F" $OUT/
     case "${2:-base}" in
       base) timeout ${T:-560} python -m benchmarks.throughput --sweep base --algos ${ALGOS:-ppo o2v dac} --out-dir $OUT ;;
-      fill) timeout ${T:-560} python -m benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 --seed-envs 256 \
-              --no-brax --missing --out-dir $OUT ;;
+      # SEED_ENVS sets the seeds sweep's envs per seed (256, the paper protocol's): at 256 the target's 10x cannot be
+      # reached, since 16 seeds of 256 are one seed of 4,096's work (H100, session 62: 8.70x against that ceiling's
+      # 9.36x); SEED_ENVS=64 asks where one seed is latency-bound enough for vmapped seeds to fill the card
+      fill) timeout ${T:-560} python -m benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 \
+              --seed-envs ${SEED_ENVS:-256} --no-brax --missing --out-dir $OUT ;;
       # O2V with its update loop unrolled (TrainConfig.update_unroll) beside the rolled loop, in one process and
       # into a side record ($OUT/unroll), so the card's record keeps its base sweep's same-process rows
       # (session 61, H100: N = 2 / 4 / 8 ran 2.2 / 2.6 / 2.7% faster than rolled). Since then Brax's PPO runs in it

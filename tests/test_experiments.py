@@ -1362,12 +1362,18 @@ def test_gpu_steps_bring_back_only_their_own_runs_metrics(tmp_path, monkeypatch)
     assert sorted(p.name for p in out.iterdir()) == ["halfcheetah-ppo.metrics.jsonl"]
 
 
-def test_gpu_steps_throughput_fill_goes_on_from_the_cards_own_record(tmp_path, capsys):
+def test_gpu_steps_throughput_fill_goes_on_from_the_cards_own_record(tmp_path, capsys, monkeypatch):
     fill, out, repo = run_gpu_steps(tmp_path, "NVIDIA H200", "tp", "fill")
     assert fill.returncode == 0, fill.stderr
     assert "benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 --seed-envs 256 --no-brax --missing" in fill.stdout
     record = repo / "benchmarks/results/throughput-nvidia-h200.json"
     assert (out / record.name).read_text() == record.read_text()  # what --missing reads, so the sweep skips its rows
+    # SEED_ENVS: the seeds sweep at another per-seed size (16 x 256 is one 4,096-env seed's work: 10x is out of reach)
+    (tmp_path / "s64").mkdir()
+    with monkeypatch.context() as env:
+        env.setenv("SEED_ENVS", "64")
+        small, _, _ = run_gpu_steps(tmp_path / "s64", "NVIDIA H100 80GB HBM3", "tp", "fill")
+    assert "--seeds 1 4 16 --seed-envs 64 --no-brax --missing" in small.stdout
     # --plan-for lists, for either card's committed record, the fill's rows that the record lacks (session 60: the
     # H100's 8, the H200's 11), so the next call's work can be read here without a GPU
     from benchmarks.throughput import main as throughput_main
