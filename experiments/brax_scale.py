@@ -262,9 +262,10 @@ def report(record: dict, readme: Path, plots_dir: Path | None = None) -> None:
         lines += ["", "Controls and ablations (ppo_gpu: our PPO at O2V's GPU preset; `--set FIELD=VALUE`: that "
                   "agent with the change):", "", "| env | run | final | SPS |", "|---|---|---|---|"]
         lines += [f"| {env} | {key} | {score(s)} | {speed(s)} |" for env, key, s in others]
-    cut = [f"{env} {key} {seed} at {r['curve'][-1]['step'] / 1e6:.1f}M steps (eval {r['curve'][-1]['eval_return']:.0f}, "
-           f"{r['curve'][-1]['wall_s']:.0f} s)" for env, keys in record.get("cut", {}).items()
-           for key, seeds in keys.items() for seed, r in seeds.items() if r["curve"]]
+    last_points = [(f"{env} {key} {seed}", r["curve"][-1]) for env, keys in record.get("cut", {}).items()
+                   for key, seeds in keys.items() for seed, r in seeds.items() if r["curve"]]
+    cut = [f"{run} at {p['step'] / 1e6:.1f}M steps (eval {p['eval_return']:.0f}, {p['wall_s']:.0f} s)"
+           for run, p in last_points]
     if cut:
         lines += ["", "Cut by a call's time limit before their end (no final; `cut` in the record): " + ", ".join(cut)
                   + "."]

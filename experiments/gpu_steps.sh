@@ -22,8 +22,9 @@ STEP=${1:-auto}
 # auto names the next step: issue 6's Brax-scale runs. Halfcheetah's are an H100's (sessions 61-62: o2v 527 s, Brax's
 # PPO 514 s, our ppo 426 s, one per call; O2V with the protocol's discount, clip and gradient clip 459 s, 2.5x O2V's
 # return), and an env's runs stay on one card, so an H100 runs halfcheetah's control (ALGOS=ppo_gpu: our PPO at
-# O2V's preset, which says whether the preset or the agent falls behind) and any other card humanoid (50M steps at 2,048 envs; no run yet, so the first call learns its length). Issue 4's left
-# are explicit steps: `tp unroll` (the update-loop A/B) and `tp fill` (the sweep points a card's record lacks;
+# O2V's preset, which says whether the preset or the agent falls behind) and any other card humanoid (50M steps at
+# 2,048 envs; no run yet, so the first call learns its length, kept as a cut curve if the limit kills it). Issue 4's
+# left are explicit steps: `tp unroll` (the update-loop A/B) and `tp fill` (the sweep points a card's record lacks;
 # `python -m benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 --seed-envs 256 --plan-for CARD` lists
 # them). Issue 3's parity record is complete since session 58, issue 7's transfer rows since session 59, the H100's
 # throughput base sweep since session 60.
