@@ -96,7 +96,8 @@ def describe(config: TrainConfig, num_devices: int = 1) -> str:
         f"adam_eps={config.adam_eps:g}\n"
         f"  lr={hp.learning_rate} clip={hp.clip_eps} discount={hp.discount} lambda={hp.gae_lambda} "
         f"reward_scaling={hp.reward_scaling} {_entropy_coefs(config)} max_grad_norm={hp.max_grad_norm}\n"
-        f"  chunks={config.num_chunks} x {config.chunk_iterations} iterations"
+        f"  chunks={config.num_chunks} x {config.chunk_iterations} iterations "
+        f"update_loop=carry:{config.update_carry},unroll:{config.update_unroll}"
     )
 
 

@@ -145,3 +145,5 @@ def test_the_settings_header_names_what_each_algorithm_has_and_the_data_path():
     assert "option_entropy=" in o2v and "action_entropy=" in o2v
     dac = describe(replace(cpu, algo="dac", num_options=3, bootstrap_truncation=False))
     assert "options K=3 actors=" in dac and "d=" not in dac and "time_limits=terminal" in dac
+    # the update loop's program shape: the GPU presets unroll it (session 62), the CPU's keep it rolled
+    assert "update_loop=carry:flat,unroll:2" in brax and "update_loop=carry:flat,unroll:1" in o2v
