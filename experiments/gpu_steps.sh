@@ -71,11 +71,19 @@ case "$STEP:$DEV" in
   # 62 a run the limit kills keeps its eval points in the record (`cut`), which --budget-s reads as its least length
   # Since session 61 ALGOS=ppo_gpu runs the control (our ppo at O2V's GPU preset) and SET="FIELD=VALUE ..." an
   # ablation of our agents (e.g. ALGOS=o2v SET="discount=0.99"), each under its own key in the record
+  # SETS="A;B;...": several ablations one after another in one call (ant's runs are ~150 s, so three fit), each
+  # with what is left of T; a later one that cannot finish is not started (--budget-s)
   bs:*)
     cp experiments/results/brax_scale.json $OUT/
-    timeout ${T:-560} python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v brax ppo} \
-      $(for s in ${SET:-}; do printf -- '--set %s ' "$s"; done)--budget-s $(( ${T:-560} - 20 )) \
-      --out $OUT/brax_scale.json ;;
+    IFS=';' read -ra ABLATIONS <<< "${SETS:-${SET:-}}"
+    [ ${#ABLATIONS[@]} -eq 0 ] && ABLATIONS=("")
+    T0=$SECONDS
+    for ab in "${ABLATIONS[@]}"; do
+      LEFT=$(( ${T:-560} - (SECONDS - T0) ))
+      [ $LEFT -gt 20 ] || break
+      timeout $LEFT python -m experiments.brax_scale --envs ${2:-ant} --algos ${ALGOS:-o2v brax ppo} \
+        $(for s in $ab; do printf -- '--set %s ' "$s"; done)--budget-s $(( LEFT - 20 )) --out $OUT/brax_scale.json
+    done ;;
   # `python -m experiments.transfer --todo --device gpu` lists the rows left (none since session 59: all six pairs x
   # o2v ppo dac ran staggered in sessions 55-59); 2M-step pairs took 80-280 s (walker o2v 265-272 s, dac 223-226 s,
   # ppo 150-180 s on an H100; cheetah's three 582 s in one call, DAC cut at 1M), so two fit a call:

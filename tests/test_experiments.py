@@ -1412,6 +1412,15 @@ def test_gpu_steps_pass_the_brax_scale_controls_and_ablations(tmp_path, monkeypa
     monkeypatch.delenv("SET")
     plain, out, _ = run_gpu_steps(tmp_path, "NVIDIA H100 80GB HBM3", "bs", "halfcheetah")
     assert f"--algos o2v ppo_gpu --budget-s 540 --out {out}/brax_scale.json" in plain.stdout
+    # SETS: one ablation after another in one call, into the same record
+    monkeypatch.setenv("SETS", "discount=0.99;discount=0.99 clip_eps=0.2")
+    monkeypatch.setenv("ALGOS", "o2v")
+    several, out, _ = run_gpu_steps(tmp_path, "NVIDIA H100 80GB HBM3", "bs", "ant")
+    runs = [line for line in several.stdout.splitlines() if "experiments.brax_scale" in line]
+    assert runs == [f"python -m experiments.brax_scale --envs ant --algos o2v --set discount=0.99 --budget-s 540 "
+                    f"--out {out}/brax_scale.json",
+                    f"python -m experiments.brax_scale --envs ant --algos o2v --set discount=0.99 --set clip_eps=0.2 "
+                    f"--budget-s 540 --out {out}/brax_scale.json"], several.stdout
 
 
 def test_gpu_steps_seed_the_brax_scale_record_on_any_card(tmp_path):
