@@ -120,6 +120,45 @@ def drop_cut(record: dict, env: str, key: str, seed: int) -> None:
             del table[name]
 
 
+def promote(record: dict, env: str, change: str, before: str) -> list[tuple[str, str]]:
+    """Our agents' GPU preset for `env` took `change` (FIELD=VALUE) where it had `before` (FIELD=OLD): each run of
+    O2V or a control keyed with `change` becomes the agent's own, and each one that sets no FIELD gets `before` in
+    its key, so that no run reads as the new preset's that did not run it. Brax's PPO and our ppo (both on Brax's
+    settings, `presets.brax_ppo`) keep their keys. Finished and cut runs alike; ValueError, with the record
+    unchanged, where a key would land on another. Returns the (old key, new key) moves."""
+    field, sep, value = change.partition("=")
+    old_field, old_sep, old_value = before.partition("=")
+    if not (sep and old_sep and field and field == old_field and value != old_value):
+        raise ValueError(f"--promote takes ENV FIELD=NEW FIELD=OLD (one field, two values), got {change!r} {before!r}")
+    moves = []
+    for key in {k for table in ("results", "cut") for k in record.get(table, {}).get(env, {})}:
+        algo, *changes = key.split(" ")
+        if algo != "o2v" and algo not in CONTROLS:
+            continue
+        if change in changes:
+            moved = [c for c in changes if c != change]
+        elif all(c.partition("=")[0] != field for c in changes):
+            moved = changes + [before]
+        else:
+            continue
+        moves.append((key, run_key(algo, tuple(moved))))
+    for table in ("results", "cut"):
+        runs = record.get(table, {}).get(env, {})
+        landing = [new for old, new in moves if old in runs]
+        clash = [new for new in landing if new in runs and new not in {old for old, _ in moves}]
+        if clash or len(set(landing)) < len(landing):
+            raise ValueError(f"--promote would write {env}'s {table} {clash or landing} over another run; "
+                             "nothing changed")
+    for table in ("results", "cut"):
+        runs = record.get(table, {}).get(env, {})
+        taken = {old: runs.pop(old) for old, _ in moves if old in runs}
+        runs.update({new: taken[old] for old, new in moves if old in taken})
+    if moves:
+        record.setdefault("promoted", []).append({"env": env, "change": change, "before": before,
+                                                  "date": time.strftime("%Y-%m-%d")})
+    return sorted(moves)
+
+
 def summarize(results: dict) -> dict:
     """{env: {algo: final eval return mean / s.e. / n, median steady SPS}} over seeds."""
     out = {}
@@ -262,6 +301,9 @@ def report(record: dict, readme: Path, plots_dir: Path | None = None) -> None:
         lines += ["", "Controls and ablations (ppo_gpu: our PPO at O2V's GPU preset; `--set FIELD=VALUE`: that "
                   "agent with the change):", "", "| env | run | final | SPS |", "|---|---|---|---|"]
         lines += [f"| {env} | {key} | {score(s)} | {speed(s)} |" for env, key, s in others]
+    for p in record.get("promoted", []):
+        lines += ["", f"{p['env']}: our agents' GPU preset took {p['change']} on {p['date']} (was {p['before']}), so "
+                  f"its earlier runs of O2V and the controls carry {p['before']} in their keys."]
     last_points = [(f"{env} {key} {seed}", r["curve"][-1]) for env, keys in record.get("cut", {}).items()
                    for key, seeds in keys.items() for seed, r in seeds.items() if r["curve"]]
     cut = [f"{run} at {p['step'] / 1e6:.1f}M steps (eval {p['eval_return']:.0f}, {p['wall_s']:.0f} s)"
@@ -303,18 +345,32 @@ def main(argv=None) -> int:
     p.add_argument("--budget-s", type=float, default=None, metavar="S",
                    help="start no run expected (from its env's longest recorded run) to end past S seconds")
     p.add_argument("--report", action="store_true", help="only rebuild the README table from --out")
+    p.add_argument("--promote", nargs=3, metavar=("ENV", "FIELD=NEW", "FIELD=OLD"),
+                   help="only re-key --out's runs after our agents' GPU preset for ENV changed FIELD from OLD to "
+                        "NEW: the ablation 'o2v FIELD=NEW' becomes 'o2v', 'o2v' becomes 'o2v FIELD=OLD'")
     args = p.parse_args(argv)
     start = time.monotonic()
     out = Path(args.out)
     if args.report:
         report(json.loads(out.read_text()), HERE / "README.md", HERE / "results")
         return 0
+    if args.promote:
+        env, change, before = args.promote
+        try:
+            record = json.loads(out.read_text())
+            moves = promote(record, env, change, before)
+        except (OSError, json.JSONDecodeError, ValueError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        save(record, out)
+        print("\n".join(f"{env}: {old!r} -> {new!r}" for old, new in moves) or f"{env}: nothing to move")
+        return 0
     try:
         steps = parse_steps(args.steps)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    from o2v_jax.config import ConfigError, validate
+    from o2v_jax.config import ConfigError, to_dict, validate
 
     changes = tuple(args.set)
     owned = {"total_steps": "--steps ENV=STEPS", "iterations_per_chunk": "EVALS (the eval points)"}
@@ -363,6 +419,8 @@ def main(argv=None) -> int:
             save(record, out)
 
         r = run_one(env, algo, steps[env], seed, changes, on_point=on_point)
+        # the settings it ran with, so a later change of the presets can tell which runs it leaves behind
+        r["config"] = to_dict(run_config(env, algo, steps[env], seed, changes))
         drop_cut(record, env, key, seed)
         record["results"].setdefault(env, {}).setdefault(key, {})[f"seed_{seed}"] = r
         print(f"{env} {run_key(algo, changes)} seed {seed}: final eval return {r['curve'][-1]['eval_return']:.1f}, "

@@ -1,6 +1,6 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
 # from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 6's Brax-scale runs: halfcheetah's ppo_gpu
-# control on an H100 (its card since session 61), bs humanoid on any other.
+# control at the preset's new discount on an H100 (its card since session 61), bs humanoid on any other.
 # Since session 51 the GPU protocol staggers episode starts (presets.paper), so that a GPU row's final return
 # comes from its last 10% as a CPU row's does; every GPU row before it is stale (`--todo` lists them).
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
@@ -19,10 +19,11 @@ else
 fi
 echo "device: $DEV"
 STEP=${1:-auto}
-# auto names the next step: issue 6's Brax-scale runs. Halfcheetah's are an H100's (sessions 61-62: o2v 527 s, Brax's
-# PPO 514 s, our ppo 426 s, one per call; O2V with the protocol's discount, clip and gradient clip 459 s, 2.5x O2V's
-# return), and an env's runs stay on one card, so an H100 runs halfcheetah's control (ALGOS=ppo_gpu: our PPO at
-# O2V's preset, which says whether the preset or the agent falls behind) and any other card humanoid (50M steps at
+# auto names the next step: issue 6's Brax-scale runs. Halfcheetah's are an H100's (sessions 61-63: o2v 527 s, Brax's
+# PPO 514 s, our ppo 426 s, one per call). At discount 0.95 the control (ppo_gpu) ran level with O2V, a third of
+# Brax's PPO, and O2V at 0.99 reached 2.7x that, so our agents' preset took 0.99 (session 63). An env's runs stay on
+# one card, so an H100 runs halfcheetah's control at the new preset (ALGOS=ppo_gpu: our PPO with O2V's networks and
+# settings, O2V/PPO at our own preset) and any other card humanoid (50M steps at
 # 2,048 envs; no run yet, so the first call learns its length, kept as a cut curve if the limit kills it). Issue 4's
 # left are explicit steps: `tp unroll` (the update-loop A/B) and `tp fill` (the sweep points a card's record lacks;
 # `python -m benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 --seed-envs 256 --plan-for CARD` lists

@@ -63,6 +63,17 @@ _GPU_OVERRIDES = {
 }
 
 
+# Where our own agents (O2V and the baselines with this engine's networks) part from Brax's published settings,
+# each measured at Brax scale (experiments/README.md). Brax's PPO in this engine (`brax_ppo`) and Brax's trainer keep
+# the published ones.
+# halfcheetah, discount 0.95 -> 0.99 (one NVIDIA H100, 20M steps, one seed each, sessions 56-63): at 0.95 O2V ends at
+# 2,055 and our PPO with O2V's networks at 2,061, where Brax's PPO reaches 6,207; O2V at 0.99 reaches 5,576 (and
+# 5,178 with the protocol's clip 0.2 and gradient clip 0.5 besides).
+_OUR_GPU_CHANGES = {
+    "halfcheetah": dict(discount=0.99),
+}
+
+
 # Brax PPO's unroll_length per task (its GAE horizon); our unroll_length is Brax's
 # batch_size * num_minibatches * unroll_length / num_envs, the steps per env per update.
 _BRAX_GAE_HORIZON = {"ant": 5, "halfcheetah": 20, "humanoid": 10, "humanoidstandup": 15, "reacher": 50,
@@ -72,8 +83,8 @@ _BRAX_GAE_HORIZON = {"ant": 5, "halfcheetah": 20, "humanoid": 10, "humanoidstand
 def brax_ppo(env: str, algo: str = "ppo") -> TrainConfig:
     """Brax's own PPO, as exactly as this engine expresses it: flat PPO with Brax's networks
     (policy 4 x 32 swish whose output gives a tanh-Gaussian's mean and std, value 5 x 256 swish,
-    both LeCun-uniform initialised), GAE over Brax's short unrolls, and the GPU preset's
-    (Brax's) sizes and hyperparameters.
+    both LeCun-uniform initialised), GAE over Brax's short unrolls, and Brax's published sizes and
+    hyperparameters (`brax_gpu`, without our agents' changes).
     Like Brax: GAE targets are recomputed with the current value net in every minibatch step
     (recompute_advantages), the policy advantage is r_t + gamma G_{t+1} - V_t (advantage=
     "brax"), not GAE's G_t - V_t, Adam's eps is optax's 1e-8 (adam_eps), the normaliser is
@@ -85,7 +96,7 @@ def brax_ppo(env: str, algo: str = "ppo") -> TrainConfig:
     only for flat PPO."""
     from o2v_jax.agents import VALUE_RECOMPUTING
 
-    base = preset(env, accelerator=True)
+    base = brax_gpu(env)
     return replace(base, algo=algo, hidden=(32,) * 4, actor_activation="swish", critic_hidden=(256,) * 5,
                    critic_activation="swish", squash_actions=True, state_dependent_std=True,
                    kernel_init="lecun_uniform", gae_horizon=_BRAX_GAE_HORIZON.get(env, 5),
@@ -94,15 +105,21 @@ def brax_ppo(env: str, algo: str = "ppo") -> TrainConfig:
                    refresh_resets=False)
 
 
+def brax_gpu(env: str) -> TrainConfig:
+    """`gpu_base` with Brax's published PPO settings for `env`: what Brax's PPO gets."""
+    override = dict(_GPU_OVERRIDES.get(env, {}))
+    hp = override.pop("hp", {})
+    return _hp(replace(gpu_base(env), **override), **hp)
+
+
 def preset(env: str, accelerator: bool) -> TrainConfig:
-    """The default configuration for `env` on a CPU (accelerator=False) or a GPU."""
+    """The default configuration for `env` on a CPU (accelerator=False) or a GPU (Brax's settings, with our
+    agents' measured changes)."""
     if env.startswith("point_goals"):
         return replace(point_goals(accelerator), env=env)
     if not accelerator:
         return cpu_base(env)
-    override = dict(_GPU_OVERRIDES.get(env, {}))
-    hp = override.pop("hp", {})
-    return _hp(replace(gpu_base(env), **override), **hp)
+    return _hp(brax_gpu(env), **_OUR_GPU_CHANGES.get(env, {}))
 
 
 # The authors' update (REFERENCE.md): 8192 samples per update, minibatch 64, 10 epochs per

@@ -176,9 +176,15 @@ def test_brax_scale_steps_and_configs():
     # the control: O2V's config to the last field but the agent
     control = brax_scale.run_config("halfcheetah", "ppo_gpu", 20_000_000, 0)
     assert control.algo == "ppo" and replace(control, algo="o2v") == hc and control.hidden != ppo.hidden
+    # our agents' halfcheetah preset parts from Brax's published discount (session 63); Brax's PPO, in this engine
+    # and in Brax's trainer, keeps it
+    brax_hc = brax_scale.run_config("halfcheetah", "brax", 20_000_000, 0)
+    assert (hc.hparams.discount, control.hparams.discount, brax_hc.hparams.discount) == (0.99, 0.99, 0.95)
+    assert brax_settings_for(brax_hc, brax_scale.EVALS["halfcheetah"], brax_scale.EVAL_ENVS)["discounting"] == 0.95
+    assert replace(hc.hparams, discount=0.95) == brax_hc.hparams
     # an ablation: the --set change and nothing else; its runs are keyed apart from the agent's
-    ablation = brax_scale.run_config("halfcheetah", "o2v", 20_000_000, 0, ("discount=0.99", "clip_eps=0.2"))
-    assert (ablation.hparams.discount, ablation.hparams.clip_eps, hc.hparams.discount) == (0.99, 0.2, 0.95)
+    ablation = brax_scale.run_config("halfcheetah", "o2v", 20_000_000, 0, ("discount=0.95", "clip_eps=0.2"))
+    assert (ablation.hparams.discount, ablation.hparams.clip_eps, hc.hparams.discount) == (0.95, 0.2, 0.99)
     assert replace(ablation, hparams=hc.hparams) == hc
     assert brax_scale.run_key("o2v", ("discount=0.99", "clip_eps=0.2")) == "o2v discount=0.99 clip_eps=0.2"
     assert brax_scale.run_key("o2v") == "o2v"
@@ -213,6 +219,10 @@ def test_brax_scale_starts_no_run_that_would_end_past_its_budget(tmp_path, monke
     runs = json.loads(out.read_text())["results"]["ant"]
     assert list(runs) == ["o2v", "brax", "ppo", "o2v discount=0.9", "ppo_gpu discount=0.9"] and clock[0] == 600.0
     assert runs["o2v discount=0.9"]["seed_0"]["curve"][-1]["eval_return"] == 101.0  # the change reached run_one
+    # each run records the settings it ran with, so a later preset change can tell which runs it leaves behind
+    stamped = runs["ppo_gpu discount=0.9"]["seed_0"]["config"]
+    assert (stamped["algo"], stamped["hparams"]["discount"], runs["o2v"]["seed_0"]["config"]["algo"]) == \
+        ("ppo", 0.9, "o2v")
     # Brax's trainer takes only translated settings: --set with brax is refused before anything runs
     before = out.read_text()
     assert brax_scale.main(["--envs", "ant", "--algos", "brax", "--set", "discount=0.9", "--out", str(out)]) == 2
@@ -221,6 +231,50 @@ def test_brax_scale_starts_no_run_that_would_end_past_its_budget(tmp_path, monke
     for owned in ("total_steps=1000", "iterations_per_chunk=3"):
         assert brax_scale.main(["--envs", "ant", "--algos", "o2v", "--set", owned, "--out", str(out)]) == 2
     assert out.read_text() == before and clock[0] == 600.0
+
+
+def test_brax_scale_promote_rekeys_our_agents_runs_after_a_preset_change(tmp_path, capsys):
+    """halfcheetah's preset took discount 0.99 (session 63): the ablation run with it becomes O2V's own row, the old
+    preset's runs of O2V and the control carry discount=0.95, an ablation that set the discount otherwise keeps its
+    key, and Brax's PPO and our ppo (Brax's settings, which did not change) keep theirs. Cut runs move alike."""
+    from experiments import brax_scale
+
+    runs = {key: {"seed_0": _run(final, 1.0)} for key, final in (
+        ("o2v", 2000.0), ("brax", 6000.0), ("ppo", 6900.0), ("ppo_gpu", 2100.0), ("o2v discount=0.99", 5500.0),
+        ("o2v discount=0.99 clip_eps=0.2", 5200.0), ("o2v discount=0.9", 900.0), ("o2v clip_eps=0.1", 1800.0))}
+    record = {"devices": {"halfcheetah": "H", "ant": "H"}, "steps": {"halfcheetah": 10, "ant": 10},
+              "results": {"halfcheetah": runs, "ant": {"o2v": {"seed_0": _run(3000.0, 1.0)}}},
+              "cut": {"halfcheetah": {"ppo_gpu discount=0.99": {"seed_0": {"curve": [{"step": 5, "eval_return": 1.0,
+                                                                                     "wall_s": 9.0}]}}}}}
+    out = tmp_path / "scale.json"
+    out.write_text(json.dumps(record))
+    assert brax_scale.main(["--promote", "halfcheetah", "discount=0.99", "discount=0.95", "--out", str(out)]) == 0
+    after = json.loads(out.read_text())
+    finals = {k: r["seed_0"]["curve"][-1]["eval_return"] for k, r in after["results"]["halfcheetah"].items()}
+    assert finals == {"o2v": 5500.0, "o2v discount=0.95": 2000.0, "brax": 6000.0, "ppo": 6900.0,
+                      "ppo_gpu discount=0.95": 2100.0, "o2v clip_eps=0.2": 5200.0, "o2v discount=0.9": 900.0,
+                      "o2v clip_eps=0.1 discount=0.95": 1800.0}
+    assert list(after["cut"]["halfcheetah"]) == ["ppo_gpu"] and after["results"]["ant"] == record["results"]["ant"]
+    assert after["summary"]["halfcheetah"]["o2v"]["mean"] == 5500.0
+    assert after["promoted"][0]["change"] == "discount=0.99"
+    assert "'o2v discount=0.99' -> 'o2v'" in capsys.readouterr().out
+    report = tmp_path / "README.md"
+    report.write_text("<!-- RESULTS:brax_scale -->\n<!-- /RESULTS:brax_scale -->\n")
+    brax_scale.report(after, report)
+    assert "halfcheetah: our agents' GPU preset took discount=0.99" in report.read_text()
+    # a promotion that would land a run on another (the old preset's 'o2v' on an ablation that set the old value) is
+    # refused, the record unchanged; so are malformed ones
+    before = out.read_text()
+    out.write_text(json.dumps(dict(record, results=dict(halfcheetah=dict(runs, **{"o2v discount=0.95": runs["o2v"]})))))
+    clashing = out.read_text()
+    assert brax_scale.main(["--promote", "halfcheetah", "discount=0.99", "discount=0.95", "--out", str(out)]) == 2
+    assert out.read_text() == clashing and "over another run" in capsys.readouterr().err
+    out.write_text(before)
+    for bad in (("discount=0.99", "clip_eps=0.2"), ("discount=0.99", "discount=0.99"), ("discount", "discount=1")):
+        assert brax_scale.main(["--promote", "halfcheetah", *bad, "--out", str(out)]) == 2
+    assert out.read_text() == before
+    assert brax_scale.main(["--promote", "halfcheetah", "discount=0.9", "discount=0.8",
+                            "--out", str(tmp_path / "missing.json")]) == 2
 
 
 def test_brax_scale_keeps_a_cut_runs_curve_and_budgets_by_it(tmp_path, monkeypatch, capsys):
@@ -1319,11 +1373,12 @@ def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
     base = {r["name"]: r.get("date") for r in throughput if (r["num_envs"], r["num_seeds"]) == (4096, 1)
             and r["num_options"] in (0, 4) and r["name"] in ("mjx_random", "brax_ppo", "ours_ppo", "ours_o2v", "ours_dac")}
     assert len(base) == 5 and None not in base.values() and len(set(base.values())) == 1, base
-    # and halfcheetah's Brax-scale runs are an H100's, with its three agents (session 62) but not the control that
-    # says whether O2V's preset or O2V falls behind: once it has it, move the H100's auto on
+    # and halfcheetah's Brax-scale runs are an H100's, with its three agents (session 62). At the old preset (discount
+    # 0.95) the control ran level with O2V, both a third of Brax's PPO, so the preset took 0.99 (session 63); the
+    # control at the new one is still to run: once it is in, move the H100's auto on
     scale = json.loads((repo / "experiments/results/brax_scale.json").read_text())
     assert scale["devices"]["halfcheetah"].startswith("NVIDIA H100")
-    assert {"o2v", "brax", "ppo"} <= set(scale["results"]["halfcheetah"])
+    assert {"o2v", "brax", "ppo", "ppo_gpu discount=0.95"} <= set(scale["results"]["halfcheetah"])
     assert "ppo_gpu" not in scale["results"]["halfcheetah"], "halfcheetah's control is in: move auto on"
     # a halfcheetah run is ~520 s: no second one starts inside the call's default 560 s limit (session 56)
     assert "--budget-s 540" in h100.stdout
