@@ -66,7 +66,7 @@ _GPU_OVERRIDES = {
 # Where our own agents (O2V and the baselines with this engine's networks) part from Brax's published settings,
 # each measured at Brax scale (experiments/README.md). Brax's PPO in this engine (`brax_ppo`) and Brax's trainer keep
 # the published ones.
-# halfcheetah, discount 0.95 -> 0.99 (one NVIDIA H100, 20M steps, one seed each, sessions 56-63): at 0.95 O2V ends at
+# halfcheetah, discount 0.95 -> 0.99 (one NVIDIA H100, 20M steps, one seed each, sessions 61-63): at 0.95 O2V ends at
 # 2,055 and our PPO with O2V's networks at 2,061, where Brax's PPO reaches 6,207; O2V at 0.99 reaches 5,576 (and
 # 5,178 with the protocol's clip 0.2 and gradient clip 0.5 besides).
 _OUR_GPU_CHANGES = {
