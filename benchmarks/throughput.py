@@ -188,8 +188,9 @@ def rollout_ms(trainer, state, repeats: int = 5) -> float:
     return 1e3 * float(np.median(times))
 
 
-def measure_brax(env_name: str, num_envs: int, sizes: dict) -> dict:
-    """Brax's own PPO with its ant settings; epochs = our chunks, no evals in between."""
+def measure_brax(env_name: str, num_envs: int, sizes: dict, breakdown: bool = True) -> dict:
+    """Brax's own PPO with its ant settings; epochs = our chunks, no evals in between; `breakdown`: its rollout
+    timed alone too (`brax_rollout`)."""
     from benchmarks import brax_compat
 
     brax_compat.install()
@@ -219,8 +220,68 @@ def measure_brax(env_name: str, num_envs: int, sizes: dict) -> dict:
     # What the first two epochs took beyond the steady rate: Brax's compile (twice, see README).
     first_two = sum(per_epoch / s for s in sps[:2])
     compile_s = max(0.0, first_two - 2 * per_epoch / steady)
+    # Brax's iteration from its SPS, and its rollout timed alone: the split that ours has as rollout_ms
+    iteration = batch * 32 * 5
+    extra = {"iteration_ms": round(1e3 * iteration / steady, 3), "rollout_ms": None}
+    if breakdown:
+        extra["rollout_ms"] = round(brax_rollout(env_name, num_envs, batch)["rollout_ms"], 3)
     return row("brax_ppo", "brax_ppo", env_name, num_envs, 0, 1, compile_s, steady, steps_done / wall, None,
-               sps_per_epoch=[round(s, 1) for s in sps])
+               sps_per_epoch=[round(s, 1) for s in sps], **extra)
+
+
+def brax_rollout(env_name: str, num_envs: int, batch_size: int, num_minibatches: int = 32, unroll_length: int = 5,
+                 episode_length: int = 1000, repeats: int = 5) -> dict:
+    """Brax PPO's rollout alone, as its training step runs it: `batch_size * num_minibatches / num_envs` scanned
+    `acting.generate_unroll`s of `unroll_length` steps with its default networks' stochastic policy on Brax's
+    training wrappers, at initial parameters (Brax's physics costs the same before and after learning, README).
+    Its time against Brax's iteration (steps / SPS) splits Brax's iteration into rollout and update, as
+    `rollout_ms` splits ours. Returns {"rollout_ms", "steps", "compiles"}; timed after two warm calls, since the
+    reset state's types differ from the step's (the weak-type retrace)."""
+    import jax
+
+    from benchmarks import brax_compat
+
+    brax_compat.install()
+    from brax import envs as brax_envs
+    from brax.training import acting
+    from brax.training.acme import running_statistics
+    from brax.training.agents.ppo import networks as ppo_networks
+
+    from o2v_jax.envs import make_env
+
+    if (batch_size * num_minibatches) % num_envs:
+        raise ValueError(f"batch_size x num_minibatches ({batch_size * num_minibatches}) must be a multiple of "
+                         f"num_envs ({num_envs})")
+    env = brax_envs.training.wrap(make_env(env_name), episode_length=episode_length, action_repeat=1)
+    key_env, key_net, key = jax.random.split(jax.random.PRNGKey(0), 3)
+    state = jax.jit(env.reset)(jax.random.split(key_env, num_envs))
+    obs_size = state.obs.shape[-1]
+    network = ppo_networks.make_ppo_networks(obs_size, env.action_size,
+                                             preprocess_observations_fn=running_statistics.normalize)
+    normalizer = running_statistics.init_state(jax.ShapeDtypeStruct((obs_size,), jax.numpy.float32))
+    params = (normalizer, network.policy_network.init(key_net), network.value_network.init(key_net))
+    policy = ppo_networks.make_inference_fn(network)(params)
+    scans = batch_size * num_minibatches // num_envs
+
+    @jax.jit
+    def roll(state, key):
+        def unroll(carry, _):
+            current, current_key = carry
+            current_key, next_key = jax.random.split(current_key)
+            current, data = acting.generate_unroll(env, current, policy, current_key, unroll_length,
+                                                   extra_fields=("truncation", "episode_metrics", "episode_done"))
+            return (current, next_key), data.reward
+
+        (state, _), rewards = jax.lax.scan(unroll, (state, key), (), length=scans)
+        return state, rewards
+
+    times = []
+    for i, k in enumerate(jax.random.split(key, repeats + 2)):
+        t = time.perf_counter()
+        state, rewards = jax.block_until_ready(roll(state, k))
+        if i >= 2:
+            times.append(time.perf_counter() - t)
+    return {"rollout_ms": 1e3 * float(np.median(times)), "steps": int(rewards.size), "compiles": roll._cache_size()}
 
 
 def run_sweeps(args, sizes, out_dir: Path, plan_for: str | None = None) -> list:

@@ -94,11 +94,12 @@ case "$STEP:$DEV" in
         keep_metrics ${TRUNS:-/tmp/truns} ${2:-cheetah}- ${ALGOS:-o2v dac} ;;
   # issue 4, seeded from this card's committed record, whose other rows it keeps, and written row by row, so a cut
   # call keeps what it measured. tp base: raw MJX, Brax's PPO and our ppo / o2v / dac at ant's 4,096 envs in one
-  # process, so that every ratio is of one run (H100: session 60, 481 s). tp fill: the points of the K, seeds (256
-  # envs each) and num_envs sweeps that the record lacks (the H200's lacks 11; the H100's 4 after session 60's six in
-  # 470 s and session 61's four in 274 s; `--plan-for CARD` lists them), in that order; a cut call's rerun goes on
-  # where it stopped once $OUT's file is copied to benchmarks/results (a later call's $OUT starts from the committed
-  # record)
+  # process, so that every ratio is of one run (H100: session 60, 481 s; since session 63 Brax's row also times its
+  # rollout alone, the split of Brax's iteration that says where O2V's last 13 ms are; ALGOS="ppo o2v" if T is
+  # short). tp fill: the points of the K, seeds (256 envs each) and num_envs sweeps that the record lacks (the
+  # H200's lacks 11; the H100's 4 after session 60's six in 470 s and session 61's four in 274 s; `--plan-for CARD`
+  # lists them), in that order; a cut call's rerun goes on where it stopped once $OUT's file is copied to
+  # benchmarks/results (a later call's $OUT starts from the committed record)
   tp:*)
     F=$(python -c "from benchmarks.results_file import device_path; print(device_path('benchmarks/results', 'throughput', '$DEV'))")
     [ -f "$F" ] && cp "$F" $OUT/

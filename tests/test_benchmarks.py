@@ -218,6 +218,36 @@ def test_throughput_base_sweep_measures_o2v_with_each_update_carry(monkeypatch, 
     assert throughput.main(args[:4] + ["2", "--out-dir", str(tmp_path)]) == 2
 
 
+def test_brax_rollout_times_brax_ppos_own_rollout_and_the_brax_row_splits_its_iteration(monkeypatch):
+    """Brax's rollout alone (its training step's scan of generate_unroll with its default policy), so that Brax's
+    iteration splits into rollout and update as ours does: it must step batch x minibatches x unroll env steps,
+    compile at most twice (the reset/step weak-type retrace) and refuse sizes that do not divide before compiling."""
+    from brax.training.agents.ppo import train as brax_ppo
+
+    from benchmarks import throughput
+
+    out = throughput.brax_rollout("point_goals", num_envs=8, batch_size=4, num_minibatches=4, unroll_length=5,
+                                  repeats=2)
+    assert out["steps"] == 4 * 4 * 5 and out["rollout_ms"] > 0 and 1 <= out["compiles"] <= 2
+    with pytest.raises(ValueError, match="must be a multiple of num_envs"):
+        throughput.brax_rollout("point_goals", num_envs=6, batch_size=4, num_minibatches=4)
+
+    def fake_train(progress_fn, num_timesteps, **settings):
+        for epoch, sps in enumerate((100.0, 200.0, 400.0, 400.0)):
+            progress_fn(epoch, {"training/sps": sps})
+
+    monkeypatch.setattr(brax_ppo, "train", fake_train)
+    seen = []
+    monkeypatch.setattr(throughput, "brax_rollout", lambda env, n, batch: seen.append((env, n, batch)) or
+                        {"rollout_ms": 3.0})
+    sizes = {"chunk_iterations": 1, "chunks": 4, "eval_envs": 4}
+    row = throughput.measure_brax("point_goals", 16, sizes)
+    # 16 envs: Brax's ant batch scaled to 8 unrolls of 5 per minibatch, 32 minibatches: 1,280 steps an iteration
+    assert seen == [("point_goals", 16, 8)] and row["rollout_ms"] == 3.0
+    assert row["iteration_ms"] == pytest.approx(1e3 * 8 * 32 * 5 / 400.0)
+    assert throughput.measure_brax("point_goals", 16, sizes, breakdown=False)["rollout_ms"] is None and len(seen) == 1
+
+
 def test_throughput_missing_measures_only_what_the_record_lacks_in_the_sweeps_order(monkeypatch, tmp_path, capsys):
     """--missing: a sweep cut by a call's time limit goes on from the rows this device's record already has."""
     from benchmarks import throughput
