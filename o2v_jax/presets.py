@@ -2,7 +2,8 @@
 
 Two families: `cpu` (the paper's protocol at a size two CPU cores finish in minutes: 8192
 samples per update, 1M steps, gamma 0.99, lambda 0.95) and `gpu` (Brax scale: thousands of envs,
-tens of millions of steps, Brax's tuned PPO settings per task where Brax published them).
+tens of millions of steps, Brax's tuned PPO settings per task where Brax published them, with our agents'
+measured changes on top: `_OUR_GPU_CHANGES`; `brax_ppo` keeps Brax's own).
 """
 
 from dataclasses import replace
