@@ -56,6 +56,29 @@ EVAL_ENVS = 128
 EVALS = {"ant": 10, "halfcheetah": 4, "humanoid": 10}
 
 
+# The runs the record should hold, in the order a card takes them: halfcheetah's control at our agents' preset (the
+# H100's env since session 61), humanoid's three agents (no card's yet: the first to run one owns the env), then ant's
+# discount ablation (the H200's env since session 54; ant's preset has Brax's 0.97, and halfcheetah's 0.95 held our
+# agents to a third of Brax's PPO, session 63).
+WANTED = (("halfcheetah", ("o2v", "brax", "ppo", "ppo_gpu")), ("humanoid", ("o2v", "brax", "ppo")),
+          ("ant", ("o2v", "brax", "ppo", "o2v discount=0.99")))
+
+
+def next_runs(record: dict, device: str) -> tuple[str, list[str], tuple[str, ...]] | None:
+    """(env, agents, --set changes) of the first WANTED runs the record lacks that `device` may run (its env has no
+    card yet or is this one's), with every agent of that env that lacks a run under the same changes; None: none."""
+    devices = env_devices(record)
+    for env, keys in WANTED:
+        if devices.get(env, device) != device:
+            continue
+        have = record.get("results", {}).get(env, {})
+        missing = [key.split(" ") for key in keys if key not in have]
+        if missing:
+            changes = missing[0][1:]
+            return env, [algo for algo, *rest in missing if rest == changes], tuple(changes)
+    return None
+
+
 def run_config(env: str, algo: str, steps: int, seed: int, changes: tuple[str, ...] = ()):
     """Our TrainConfig for (env, algo) with `--set` changes (FIELD=VALUE); for "brax" the config
     whose settings Brax's trainer gets; "ppo_gpu" is O2V's GPU preset with flat PPO as the agent."""
@@ -345,6 +368,8 @@ def main(argv=None) -> int:
     p.add_argument("--budget-s", type=float, default=None, metavar="S",
                    help="start no run expected (from its env's longest recorded run) to end past S seconds")
     p.add_argument("--report", action="store_true", help="only rebuild the README table from --out")
+    p.add_argument("--next", metavar="DEVICE", help="only print the next runs (ENV;AGENTS;CHANGES) that --out lacks "
+                   "and DEVICE may run (WANTED's order), or nothing; experiments/gpu_steps.sh auto reads it")
     p.add_argument("--promote", nargs=3, metavar=("ENV", "FIELD=NEW", "FIELD=OLD"),
                    help="only re-key --out's runs after our agents' GPU preset for ENV changed FIELD from OLD to "
                         "NEW: the ablation 'o2v FIELD=NEW' becomes 'o2v', 'o2v' becomes 'o2v FIELD=OLD'")
@@ -353,6 +378,17 @@ def main(argv=None) -> int:
     out = Path(args.out)
     if args.report:
         report(json.loads(out.read_text()), HERE / "README.md", HERE / "results")
+        return 0
+    if args.next:
+        try:
+            record = json.loads(out.read_text()) if out.exists() else {}
+        except json.JSONDecodeError as err:
+            print(f"error: {out} is not a results file ({err})", file=sys.stderr)
+            return 2
+        runs = next_runs(record, args.next)
+        if runs is not None:
+            env, algos, changes = runs
+            print(f"{env};{' '.join(algos)};{' '.join(changes)}")
         return 0
     if args.promote:
         env, change, before = args.promote

@@ -1,6 +1,6 @@
 # The pending GPU work, one step per lent-machine call: `bash experiments/gpu_steps.sh STEP [ARGS]`
-# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 6's Brax-scale runs: halfcheetah's ppo_gpu
-# control at the preset's new discount on an H100 (its card since session 61), bs humanoid on any other.
+# from the repo root, carrying .whl (see gpu_env.sh). STEP auto: issue 6's next Brax-scale runs that the record lacks
+# and this card may run (below).
 # Since session 51 the GPU protocol staggers episode starts (presets.paper), so that a GPU row's final return
 # comes from its last 10% as a CPU row's does; every GPU row before it is stale (`--todo` lists them).
 # T=SECONDS caps a step's run; SEEDS=N sets the parity step's seeds (3).
@@ -19,19 +19,21 @@ else
 fi
 echo "device: $DEV"
 STEP=${1:-auto}
-# auto names the next step: issue 6's Brax-scale runs. Halfcheetah's are an H100's (sessions 61-63: o2v 527 s, Brax's
-# PPO 514 s, our ppo 426 s, one per call). At discount 0.95 the control (ppo_gpu) ran level with O2V, a third of
-# Brax's PPO, and O2V at 0.99 reached 2.7x that, so our agents' preset took 0.99 (session 63). An env's runs stay on
-# one card, so an H100 runs halfcheetah's control at the new preset (ALGOS=ppo_gpu: our PPO with O2V's networks and
-# settings, O2V/PPO at our own preset) and any other card humanoid (50M steps at
-# 2,048 envs; no run yet, so the first call learns its length, kept as a cut curve if the limit kills it). Issue 4's
-# left are explicit steps: `tp unroll` (the update-loop A/B) and `tp fill` (the sweep points a card's record lacks;
-# `python -m benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 --seed-envs 256 --plan-for CARD` lists
-# them). Issue 3's parity record is complete since session 58, issue 7's transfer rows since session 59, the H100's
-# throughput base sweep since session 60.
+# auto names the next step: issue 6's Brax-scale runs, the first that the committed record lacks and this card may
+# run (`python -m experiments.brax_scale --next CARD`, brax_scale.WANTED's order: halfcheetah's control at our
+# agents' preset on the H100, halfcheetah's card since session 61; humanoid's three agents on the first card to start
+# it, 50M steps at 2,048 envs, kept as a cut curve if the limit kills a run; ant's discount ablation on the H200, ant's
+# card since session 54). ALGOS and SET given by hand win. Halfcheetah's runs took 426-527 s, one per call. Issue 4's
+# left are explicit steps: `tp base` (the base sweep in one process, Brax's rollout split included), `tp unroll` (the
+# update-loop A/B) and `tp fill` (the sweep points a card's record lacks; `python -m benchmarks.throughput --sweep
+# options seeds envs --seeds 1 4 16 --seed-envs 256 --plan-for CARD` lists them). Issue 3's parity record is complete
+# since session 58, issue 7's transfer rows since session 59, the H100's throughput base sweep since session 60.
 if [ "$STEP" = auto ]; then
-  case "$DEV" in *H100*) set -- bs halfcheetah; ALGOS=${ALGOS:-ppo_gpu} ;; *) set -- bs humanoid ;; esac
-  STEP=$1; echo "auto: $* ${ALGOS:-}"
+  NEXT=$(python -m experiments.brax_scale --next "$DEV") || { echo "auto: brax_scale --next failed"; exit 2; }
+  IFS=';' read -r NEXT_ENV NEXT_ALGOS NEXT_SET <<< "$NEXT"
+  if [ -z "$NEXT_ENV" ]; then echo "auto: the Brax-scale record has nothing left for $DEV"; exit 0; fi
+  set -- bs $NEXT_ENV; ALGOS=${ALGOS:-$NEXT_ALGOS}; SET=${SET:-$NEXT_SET}
+  STEP=$1; echo "auto: $* $ALGOS${SET:+ --set $SET}"
 fi
 # keep_metrics DIR PREFIX ALGO...: each run's metrics.jsonl (losses, entropies, option usage per log point) comes
 # back beside the side file; only the runs of this step (PREFIX then one of its agents, and that run's variants),

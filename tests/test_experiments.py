@@ -233,6 +233,36 @@ def test_brax_scale_starts_no_run_that_would_end_past_its_budget(tmp_path, monke
     assert out.read_text() == before and clock[0] == 600.0
 
 
+def test_brax_scale_next_runs_follow_the_wanted_order_and_each_envs_card(tmp_path, capsys):
+    """gpu_steps auto's choice: the first wanted runs the record lacks on an env that is this card's or no card's, with
+    every agent of that env missing under the same changes; an env another card owns is skipped."""
+    from experiments import brax_scale
+
+    h100, h200 = "NVIDIA H100 80GB HBM3", "NVIDIA H200"
+    runs = lambda *keys: {key: {"seed_0": _run(1.0, 1.0)} for key in keys}
+    record = {"devices": {"halfcheetah": h100, "ant": h200},
+              "results": {"halfcheetah": runs("o2v", "brax", "ppo"), "ant": runs("o2v", "brax", "ppo")}}
+    assert brax_scale.next_runs(record, h100) == ("halfcheetah", ["ppo_gpu"], ())
+    assert brax_scale.next_runs(record, h200) == ("humanoid", ["o2v", "brax", "ppo"], ())
+    # once the H100 has its control it takes humanoid, which no card has yet; once it owns humanoid the H200 goes on
+    # to ant's ablation
+    record["results"]["halfcheetah"].update(runs("ppo_gpu"))
+    assert brax_scale.next_runs(record, h100) == ("humanoid", ["o2v", "brax", "ppo"], ())
+    record["devices"]["humanoid"], record["results"]["humanoid"] = h100, runs("o2v")
+    assert brax_scale.next_runs(record, h100) == ("humanoid", ["brax", "ppo"], ())
+    assert brax_scale.next_runs(record, h200) == ("ant", ["o2v"], ("discount=0.99",))
+    record["results"]["ant"].update(runs("o2v discount=0.99"))
+    assert brax_scale.next_runs(record, h200) is None
+    assert brax_scale.next_runs({}, "NVIDIA B200") == ("halfcheetah", ["o2v", "brax", "ppo", "ppo_gpu"], ())
+    out = tmp_path / "scale.json"
+    out.write_text(json.dumps(record))
+    assert brax_scale.main(["--next", h100, "--out", str(out)]) == 0
+    assert capsys.readouterr().out == "humanoid;brax ppo;\n"
+    assert brax_scale.main(["--next", h200, "--out", str(out)]) == 0 and capsys.readouterr().out == ""
+    out.write_text("{broken")
+    assert brax_scale.main(["--next", h200, "--out", str(out)]) == 2
+
+
 def test_brax_scale_promote_rekeys_our_agents_runs_after_a_preset_change(tmp_path, capsys):
     """halfcheetah's preset took discount 0.99 (session 63): the ablation run with it becomes O2V's own row, the old
     preset's runs of O2V and the control carry discount=0.95, an ablation that set the discount otherwise keeps its
@@ -1354,7 +1384,6 @@ def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
 
     h100, out, repo = run_gpu_steps(tmp_path, "NVIDIA H100 80GB HBM3", "auto")
     assert h100.returncode == 0, h100.stderr
-    assert "experiments.brax_scale --envs halfcheetah --algos ppo_gpu" in h100.stdout
     assert "experiments.transfer" not in h100.stdout and "brax_parity" not in h100.stdout
     # the parity step is done: the H100 record has three seeds a side, Brax's with diagnostics, and a summary
     # (session 58); while it lacked ours, auto on an H100 ran them (session 55 found it running seeds all skipped)
@@ -1373,21 +1402,22 @@ def test_gpu_steps_auto_picks_the_work_each_card_still_has(tmp_path):
     base = {r["name"]: r.get("date") for r in throughput if (r["num_envs"], r["num_seeds"]) == (4096, 1)
             and r["num_options"] in (0, 4) and r["name"] in ("mjx_random", "brax_ppo", "ours_ppo", "ours_o2v", "ours_dac")}
     assert len(base) == 5 and None not in base.values() and len(set(base.values())) == 1, base
-    # and halfcheetah's Brax-scale runs are an H100's, with its three agents (session 62). At the old preset (discount
-    # 0.95) the control ran level with O2V, both a third of Brax's PPO, so the preset took 0.99 (session 63); the
-    # control at the new one is still to run: once it is in, move the H100's auto on
+    # and the Brax-scale runs: auto runs what the committed record lacks for the card (brax_scale.next_runs). Since
+    # session 63 that is halfcheetah's control at our agents' new discount on the H100, humanoid on the H200
+    from experiments import brax_scale
+
     scale = json.loads((repo / "experiments/results/brax_scale.json").read_text())
     assert scale["devices"]["halfcheetah"].startswith("NVIDIA H100")
     assert {"o2v", "brax", "ppo", "ppo_gpu discount=0.95"} <= set(scale["results"]["halfcheetah"])
-    assert "ppo_gpu" not in scale["results"]["halfcheetah"], "halfcheetah's control is in: move auto on"
+    env, algos, changes = brax_scale.next_runs(scale, "NVIDIA H100 80GB HBM3")
+    assert f"experiments.brax_scale --envs {env} --algos {' '.join(algos)} " \
+           + "".join(f"--set {c} " for c in changes) + "--budget-s 540" in h100.stdout
     # a halfcheetah run is ~520 s: no second one starts inside the call's default 560 s limit (session 56)
     assert "--budget-s 540" in h100.stdout
-
-    # an env's runs stay on one card, so another card takes the env no card has started: humanoid
     h200, _, _ = run_gpu_steps(tmp_path, "NVIDIA H200", "auto")
     assert h200.returncode == 0, h200.stderr
-    assert "experiments.brax_scale --envs humanoid --algos o2v brax ppo" in h200.stdout
-    assert "humanoid" not in scale["results"] and "humanoid" not in scale["devices"]
+    env, algos, changes = brax_scale.next_runs(scale, "NVIDIA H200")
+    assert f"experiments.brax_scale --envs {env} --algos {' '.join(algos)} " in h200.stdout
     assert "brax_parity" not in h200.stdout
 
 
