@@ -260,11 +260,13 @@ def brax_rollout(env_name: str, num_envs: int, batch_size: int, num_minibatches:
                                              preprocess_observations_fn=running_statistics.normalize)
     normalizer = running_statistics.init_state(jax.ShapeDtypeStruct((obs_size,), jax.numpy.float32))
     params = (normalizer, network.policy_network.init(key_net), network.value_network.init(key_net))
-    policy = ppo_networks.make_inference_fn(network)(params)
+    make_policy = ppo_networks.make_inference_fn(network)
     scans = batch_size * num_minibatches // num_envs
 
     @jax.jit
-    def roll(state, key):
+    def roll(state, key, params):  # the parameters as an input, as in Brax's step: no constant-folded weights
+        policy = make_policy(params)
+
         def unroll(carry, _):
             current, current_key = carry
             current_key, next_key = jax.random.split(current_key)
@@ -278,7 +280,7 @@ def brax_rollout(env_name: str, num_envs: int, batch_size: int, num_minibatches:
     times = []
     for i, k in enumerate(jax.random.split(key, repeats + 2)):
         t = time.perf_counter()
-        state, rewards = jax.block_until_ready(roll(state, k))
+        state, rewards = jax.block_until_ready(roll(state, k, params))
         if i >= 2:
             times.append(time.perf_counter() - t)
     return {"rollout_ms": 1e3 * float(np.median(times)), "steps": int(rewards.size), "compiles": roll._cache_size()}
