@@ -188,6 +188,12 @@ def rollout_ms(trainer, state, repeats: int = 5) -> float:
     return 1e3 * float(np.median(times))
 
 
+# Brax's ant PPO sizes at 4,096 envs (its published settings): each iteration is 32 minibatches of 2,048 unrolls
+# of 5 steps; other env counts scale the unrolls per minibatch. measure_brax trains them, brax_rollout times their
+# rollout.
+BRAX_UNROLL, BRAX_MINIBATCHES, BRAX_BATCH_AT_4096 = 5, 32, 2048
+
+
 def measure_brax(env_name: str, num_envs: int, sizes: dict, breakdown: bool = True) -> dict:
     """Brax's own PPO with its ant settings; epochs = our chunks, no evals in between; `breakdown`: its rollout
     timed alone too (`brax_rollout`)."""
@@ -198,8 +204,9 @@ def measure_brax(env_name: str, num_envs: int, sizes: dict, breakdown: bool = Tr
 
     from o2v_jax.envs import make_env
 
-    per_epoch = sizes["chunk_iterations"] * 2048 * 32 * 5 * num_envs // 4096
-    batch = max(1, 2048 * num_envs // 4096)
+    batch = max(1, BRAX_BATCH_AT_4096 * num_envs // 4096)
+    iteration = batch * BRAX_MINIBATCHES * BRAX_UNROLL
+    per_epoch = sizes["chunk_iterations"] * iteration
     epochs = sizes["chunks"]
     sps, stamps = [], []
     t0 = time.perf_counter()
@@ -210,8 +217,8 @@ def measure_brax(env_name: str, num_envs: int, sizes: dict, breakdown: bool = Tr
             sps.append(float(metrics["training/sps"]))
 
     brax_ppo.train(environment=make_env(env_name), num_timesteps=per_epoch * epochs, num_evals=epochs + 1,
-                   reward_scaling=10.0, episode_length=1000, normalize_observations=True, unroll_length=5,
-                   num_minibatches=32, num_updates_per_batch=4, discounting=0.97, learning_rate=3e-4,
+                   reward_scaling=10.0, episode_length=1000, normalize_observations=True, unroll_length=BRAX_UNROLL,
+                   num_minibatches=BRAX_MINIBATCHES, num_updates_per_batch=4, discounting=0.97, learning_rate=3e-4,
                    entropy_cost=1e-2, num_envs=num_envs, batch_size=batch, num_eval_envs=sizes["eval_envs"],
                    progress_fn=progress, seed=0)
     wall = time.perf_counter() - t0
@@ -221,7 +228,6 @@ def measure_brax(env_name: str, num_envs: int, sizes: dict, breakdown: bool = Tr
     first_two = sum(per_epoch / s for s in sps[:2])
     compile_s = max(0.0, first_two - 2 * per_epoch / steady)
     # Brax's iteration from its SPS, and its rollout timed alone: the split that ours has as rollout_ms
-    iteration = batch * 32 * 5
     extra = {"iteration_ms": round(1e3 * iteration / steady, 3), "rollout_ms": None}
     if breakdown:
         extra["rollout_ms"] = round(brax_rollout(env_name, num_envs, batch)["rollout_ms"], 3)
@@ -229,8 +235,8 @@ def measure_brax(env_name: str, num_envs: int, sizes: dict, breakdown: bool = Tr
                sps_per_epoch=[round(s, 1) for s in sps], **extra)
 
 
-def brax_rollout(env_name: str, num_envs: int, batch_size: int, num_minibatches: int = 32, unroll_length: int = 5,
-                 episode_length: int = 1000, repeats: int = 5) -> dict:
+def brax_rollout(env_name: str, num_envs: int, batch_size: int, num_minibatches: int = BRAX_MINIBATCHES,
+                 unroll_length: int = BRAX_UNROLL, episode_length: int = 1000, repeats: int = 5) -> dict:
     """Brax PPO's rollout alone, as its training step runs it: `batch_size * num_minibatches / num_envs` scanned
     `acting.generate_unroll`s of `unroll_length` steps with its default networks' stochastic policy on Brax's
     training wrappers, at initial parameters (Brax's physics costs the same before and after learning, README).
@@ -238,10 +244,6 @@ def brax_rollout(env_name: str, num_envs: int, batch_size: int, num_minibatches:
     `rollout_ms` splits ours. Returns {"rollout_ms", "steps", "compiles"}; timed after two warm calls, since the
     reset state's types differ from the step's (the weak-type retrace)."""
     import jax
-
-    from benchmarks import brax_compat
-
-    brax_compat.install()
     from brax import envs as brax_envs
     from brax.training import acting
     from brax.training.acme import running_statistics
