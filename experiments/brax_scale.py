@@ -72,10 +72,10 @@ def next_runs(record: dict, device: str) -> tuple[str, list[str], tuple[str, ...
         if devices.get(env, device) != device:
             continue
         have = record.get("results", {}).get(env, {})
-        missing = [key.split(" ") for key in keys if key not in have]
+        missing = [split_key(key) for key in keys if key not in have]
         if missing:
-            changes = missing[0][1:]
-            return env, [algo for algo, *rest in missing if rest == changes], tuple(changes)
+            changes = missing[0][1]
+            return env, [algo for algo, rest in missing if rest == changes], changes
     return None
 
 
@@ -99,6 +99,12 @@ def run_config(env: str, algo: str, steps: int, seed: int, changes: tuple[str, .
 def run_key(algo: str, changes: tuple[str, ...] = ()) -> str:
     """A run's key in the record: the agent, then its `--set` changes (an ablation, kept apart)."""
     return " ".join((algo, *changes))
+
+
+def split_key(key: str) -> tuple[str, tuple[str, ...]]:
+    """run_key's inverse: (agent, changes)."""
+    algo, *changes = key.split(" ")
+    return algo, tuple(changes)
 
 
 def run_one(env: str, algo: str, steps: int, seed: int, changes: tuple[str, ...] = (), on_point=None) -> dict:
@@ -155,20 +161,21 @@ def promote(record: dict, env: str, change: str, before: str) -> list[tuple[str,
         raise ValueError(f"--promote takes ENV FIELD=NEW FIELD=OLD (one field, two values), got {change!r} {before!r}")
     moves = []
     for key in {k for table in ("results", "cut") for k in record.get(table, {}).get(env, {})}:
-        algo, *changes = key.split(" ")
+        algo, changes = split_key(key)
         if algo != "o2v" and algo not in CONTROLS:
             continue
         if change in changes:
-            moved = [c for c in changes if c != change]
+            moved = tuple(c for c in changes if c != change)
         elif all(c.partition("=")[0] != field for c in changes):
-            moved = changes + [before]
+            moved = changes + (before,)
         else:
             continue
-        moves.append((key, run_key(algo, tuple(moved))))
+        moves.append((key, run_key(algo, moved)))
+    moving = {old for old, _ in moves}
     for table in ("results", "cut"):
         runs = record.get(table, {}).get(env, {})
         landing = [new for old, new in moves if old in runs]
-        clash = [new for new in landing if new in runs and new not in {old for old, _ in moves}]
+        clash = [new for new in landing if new in runs and new not in moving]
         if clash or len(set(landing)) < len(landing):
             raise ValueError(f"--promote would write {env}'s {table} {clash or landing} over another run; "
                              "nothing changed")
