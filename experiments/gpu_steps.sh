@@ -77,7 +77,8 @@ case "$STEP:$DEV" in
   # SETS="A;B;...": several ablations one after another in one call (ant's runs are ~150 s, so three fit), each
   # with what is left of T; a later one that cannot finish is not started (--budget-s)
   bs:*)
-    cp experiments/results/brax_scale.json $OUT/
+    # only when $OUT has none yet: a call that chains two steps keeps the first one's runs
+    [ -f $OUT/brax_scale.json ] || cp experiments/results/brax_scale.json $OUT/
     IFS=';' read -ra ABLATIONS <<< "${SETS:-${SET:-}}"
     [ ${#ABLATIONS[@]} -eq 0 ] && ABLATIONS=("")
     T0=$SECONDS
@@ -104,7 +105,7 @@ case "$STEP:$DEV" in
   # benchmarks/results (a later call's $OUT starts from the committed record)
   tp:*)
     F=$(python -c "from benchmarks.results_file import device_path; print(device_path('benchmarks/results', 'throughput', '$DEV'))")
-    [ -f "$F" ] && cp "$F" $OUT/
+    [ -f "$F" ] && [ ! -f "$OUT/$(basename "$F")" ] && cp "$F" $OUT/
     case "${2:-base}" in
       base) timeout ${T:-560} python -m benchmarks.throughput --sweep base --algos ${ALGOS:-ppo o2v dac} --out-dir $OUT ;;
       # SEED_ENVS sets the seeds sweep's envs per seed (256, the paper protocol's): at 256 the target's 10x cannot be

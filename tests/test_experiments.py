@@ -1447,6 +1447,23 @@ def test_gpu_steps_bring_back_only_their_own_runs_metrics(tmp_path, monkeypatch)
     assert sorted(p.name for p in out.iterdir()) == ["halfcheetah-ppo.metrics.jsonl"]
 
 
+def test_gpu_steps_chained_in_one_call_keep_the_first_steps_results(tmp_path):
+    # one call may run two steps into one $OUT (a fill, then a base sweep; two Brax-scale envs): the second seeds
+    # $OUT from the committed record only when $OUT has no file yet, or it would overwrite the first step's rows
+    card = "NVIDIA H100 80GB HBM3"
+    first, out, repo = run_gpu_steps(tmp_path, card, "tp", "fill")
+    assert first.returncode == 0, first.stderr
+    (tp,) = [p for p in out.iterdir() if p.name.startswith("throughput-")]
+    assert tp.read_text() == (repo / "benchmarks/results" / tp.name).read_text()
+    tp.write_text("rows of the first step")
+    (out / "brax_scale.json").write_text("runs of the first step")
+    for step in (("tp", "base"), ("bs", "humanoid")):
+        again, _, _ = run_gpu_steps(tmp_path, card, *step)
+        assert again.returncode == 0, again.stderr
+    assert tp.read_text() == "rows of the first step"
+    assert (out / "brax_scale.json").read_text() == "runs of the first step"
+
+
 def test_gpu_steps_throughput_fill_goes_on_from_the_cards_own_record(tmp_path, capsys, monkeypatch):
     fill, out, repo = run_gpu_steps(tmp_path, "NVIDIA H200", "tp", "fill")
     assert fill.returncode == 0, fill.stderr
