@@ -122,7 +122,10 @@ case "$STEP:$DEV" in
       # it and the o2vunroll rows UNROLL (default 1, the rolled loop)
       unroll) timeout ${T:-560} python -m benchmarks.throughput --algos o2v o2vtree o2vunroll o2vtreeunroll \
                 --update-unroll ${UNROLL:-1} --out-dir $OUT/unroll ;;
-      *) echo "tp base|fill|unroll, not $2"; exit 2 ;;
+      # Brax's rollout / update split beside O2V's in one process (raw MJX, Brax's PPO, O2V; ALGOS="ppo o2v" adds our
+      # PPO, ~90 s more), into a side record ($OUT/split), so the card's record keeps its base sweep's one-process rows
+      split) timeout ${T:-420} python -m benchmarks.throughput --sweep base --algos ${ALGOS:-o2v} --out-dir $OUT/split ;;
+      *) echo "tp base|fill|unroll|split, not $2"; exit 2 ;;
     esac ;;
   flags:*)
     SP=$(python -c "import jaxlib,os;print(os.path.dirname(os.path.dirname(jaxlib.__file__)))")

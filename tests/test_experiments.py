@@ -1493,7 +1493,12 @@ def test_gpu_steps_throughput_fill_goes_on_from_the_cards_own_record(tmp_path, c
         assert "ours_o2v env=ant envs=4096 K=4 seeds=1" in recorded  # a fill row the record has is not listed
     (tmp_path / "x").mkdir()
     bad, _, _ = run_gpu_steps(tmp_path / "x", "NVIDIA H200", "tp", "everything")
-    assert bad.returncode == 2 and "tp base|fill|unroll" in bad.stdout
+    assert bad.returncode == 2 and "tp base|fill|unroll|split" in bad.stdout
+    # the split step's rows go to a side record: the card's record keeps its base sweep's one-process rows
+    (tmp_path / "sp").mkdir()
+    split, out, _ = run_gpu_steps(tmp_path / "sp", "NVIDIA H100 80GB HBM3", "tp", "split")
+    assert split.returncode == 0, split.stderr
+    assert f"benchmarks.throughput --sweep base --algos o2v --out-dir {out}/split" in split.stdout
     (tmp_path / "u").mkdir()
     unroll, out_u, _ = run_gpu_steps(tmp_path / "u", "NVIDIA H100 80GB HBM3", "tp", "unroll")
     assert unroll.returncode == 0, unroll.stderr
