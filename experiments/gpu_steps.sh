@@ -24,7 +24,8 @@ STEP=${1:-auto}
 # agents' preset on the H100, halfcheetah's card since session 61; humanoid's three agents on the first card to start
 # it, 50M steps at 2,048 envs, kept as a cut curve if the limit kills a run; ant's discount ablation on the H200, ant's
 # card since session 54). ALGOS and SET given by hand win. Halfcheetah's runs took 426-527 s, one per call. Issue 4's
-# left are explicit steps: `tp base` (the base sweep in one process, Brax's rollout split included), `tp unroll` (the
+# left are explicit steps: `tp base` (the base sweep in one process, Brax's rollout split included), `tp split` (that
+# split beside O2V's alone, into a side record), `tp unroll` (the
 # update-loop A/B) and `tp fill` (the sweep points a card's record lacks; `python -m benchmarks.throughput --sweep
 # options seeds envs --seeds 1 4 16 --seed-envs 256 --plan-for CARD` lists them). Issue 3's parity record is complete
 # since session 58, issue 7's transfer rows since session 59, the H100's throughput base sweep since session 60.
