@@ -25,9 +25,9 @@ STEP=${1:-auto}
 # it, 50M steps at 2,048 envs, kept as a cut curve if the limit kills a run; ant's discount ablation on the H200, ant's
 # card since session 54). ALGOS and SET given by hand win. Halfcheetah's runs took 426-527 s, one per call. Issue 4's
 # left are explicit steps: `tp base` (the base sweep in one process, Brax's rollout split included), `tp split` (that
-# split beside O2V's alone, into a side record), `tp unroll` (the
-# update-loop A/B) and `tp fill` (the sweep points a card's record lacks; `python -m benchmarks.throughput --sweep
-# options seeds envs --seeds 1 4 16 --seed-envs 256 --plan-for CARD` lists them). Issue 3's parity record is complete
+# split beside O2V's alone, into a side record), `tp unroll` (the update-loop A/B) and `tp fill` (the sweep points a
+# card's record lacks; `python -m benchmarks.throughput --sweep options seeds envs --seeds 1 4 16 --seed-envs 256
+# --plan-for CARD` lists them). Issue 3's parity record is complete
 # since session 58, issue 7's transfer rows since session 59, the H100's throughput base sweep since session 60.
 if [ "$STEP" = auto ]; then
   NEXT=$(python -m experiments.brax_scale --next "$DEV") || { echo "auto: brax_scale --next failed"; exit 2; }
@@ -43,6 +43,9 @@ fi
 keep_metrics() { local dir=$1 prefix=$2 a d; shift 2
   for a in "$@"; do for d in "$dir/$prefix$a/" "$dir/$prefix$a"-*/; do
     [ -f "$d/metrics.jsonl" ] && cp "$d/metrics.jsonl" "$OUT/$(basename "$d").metrics.jsonl"; done; done; return 0; }
+# seed_out FILE: $OUT starts from the committed FILE unless $OUT has it already, so that a call which chains two steps
+# keeps the first one's results
+seed_out() { [ -f "$OUT/$(basename "$1")" ] || cp "$1" "$OUT/"; }
 # m1m NAME TASK ALGO...: paper-protocol pairs into $OUT/NAME.json; the runs of TASK alone come back
 m1m() { timeout ${T:-540} python -m experiments.mujoco_1m --seeds 10 --out $OUT/$1.json --runs-dir ${RUNS:-/tmp/runs} \
           --tasks $2 --algos "${@:3}"; r=$?
@@ -51,12 +54,12 @@ case "$STEP:$DEV" in
   # our seeds of the current --preset brax (~150 s each on an H100); seeds already in the record are skipped, so
   # SEEDS=4 runs a fourth once the three are there
   parity:*)
-    [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
+    seed_out benchmarks/results/brax_parity.json
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds ${SEEDS:-3} --only ours --out $OUT/brax_parity.json ;;
   # issue 3: Brax's seeds that lack training diagnostics, again (session 57 reran all three, 208-230 s each; the record
   # is an H100's)
   pbrax:*H100*)
-    [ -f $OUT/brax_parity.json ] || cp benchmarks/results/brax_parity.json $OUT/
+    seed_out benchmarks/results/brax_parity.json
     timeout ${T:-545} python -m benchmarks.brax_parity --seeds 3 --only brax --rerun-undiagnosed --out $OUT/brax_parity.json ;;
   pbrax:*) echo "pbrax extends the parity record of an H100; this is $DEV"; exit 2 ;;
   # one (task, agent) of issue 6 per call, staggered. Sessions 52, 54 and 55 (H200) ran humanoidstandup's five
@@ -78,8 +81,7 @@ case "$STEP:$DEV" in
   # SETS="A;B;...": several ablations one after another in one call (ant's runs are ~150 s, so three fit), each
   # with what is left of T; a later one that cannot finish is not started (--budget-s)
   bs:*)
-    # only when $OUT has none yet: a call that chains two steps keeps the first one's runs
-    [ -f $OUT/brax_scale.json ] || cp experiments/results/brax_scale.json $OUT/
+    seed_out experiments/results/brax_scale.json
     IFS=';' read -ra ABLATIONS <<< "${SETS:-${SET:-}}"
     [ ${#ABLATIONS[@]} -eq 0 ] && ABLATIONS=("")
     T0=$SECONDS
@@ -99,14 +101,14 @@ case "$STEP:$DEV" in
   # issue 4, seeded from this card's committed record, whose other rows it keeps, and written row by row, so a cut
   # call keeps what it measured. tp base: raw MJX, Brax's PPO and our ppo / o2v / dac at ant's 4,096 envs in one
   # process, so that every ratio is of one run (H100: session 60, 481 s; since session 63 Brax's row also times its
-  # rollout alone, the split of Brax's iteration that says where O2V's last 13 ms are; ALGOS="ppo o2v" if T is
-  # short). tp fill: the points of the K, seeds (256 envs each) and num_envs sweeps that the record lacks (the
+  # rollout alone, the split of Brax's iteration that says where O2V's last 13 ms are; a base sweep of fewer agents
+  # would leave the record's base rows from two processes, so `tp split` measures that split alone). tp fill: the points of the K, seeds (256 envs each) and num_envs sweeps that the record lacks (the
   # H200's lacks 11; the H100's 4 after session 60's six in 470 s and session 61's four in 274 s; `--plan-for CARD`
   # lists them), in that order; a cut call's rerun goes on where it stopped once $OUT's file is copied to
   # benchmarks/results (a later call's $OUT starts from the committed record)
   tp:*)
     F=$(python -c "from benchmarks.results_file import device_path; print(device_path('benchmarks/results', 'throughput', '$DEV'))")
-    [ -f "$F" ] && [ ! -f "$OUT/$(basename "$F")" ] && cp "$F" $OUT/
+    [ -f "$F" ] && seed_out "$F"
     case "${2:-base}" in
       base) timeout ${T:-560} python -m benchmarks.throughput --sweep base --algos ${ALGOS:-ppo o2v dac} --out-dir $OUT ;;
       # SEED_ENVS sets the seeds sweep's envs per seed (256, the paper protocol's): at 256 the target's 10x cannot be
